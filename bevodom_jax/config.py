@@ -1,0 +1,295 @@
+"""Configs as code: frozen nested dataclasses, presets, dotted overrides.
+
+Every config is hashable, so a sub-config can be a static argument of `jax.jit`. Functions get the
+sub-config they need (`cfg.model.lss`), never the whole `Config`.
+
+Presets live in `experiments/configs/kitti.py` (`get_config(name)`); this module holds the schema,
+the paper's defaults and the override machinery.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+  """Where the frames come from and how pairs are drawn."""
+
+  # Empty: use the embedded synthetic world (generated and cached under `synthetic_root`).
+  kitti_root: str = ""
+  synthetic_root: str = "runs/cache/synthetic"
+  # TFRecord dataset root; empty: `<kitti_root or synthetic_root>/../tfrecords-<hash>` chosen by the run.
+  tfrecord_root: str = ""
+  train_sequences: tuple[str, ...] = ("00", "01", "02", "03", "04", "05", "06", "07", "08")
+  test_sequences: tuple[str, ...] = ("09", "10")
+  # Frames per synthetic sequence; 0 keeps the generator's per-sequence defaults.
+  synthetic_frames: int = 0
+  synthetic_seed: int = 0
+  # Network input size (H, W); images are resized to it and K follows (REFERENCE.md §1.1).
+  image_hw: tuple[int, int] = (384, 1216)
+  # Training pairs: (i, j) with GT ego distance in [min, max] metres.
+  pair_min_dist_m: float = 0.0
+  pair_max_dist_m: float = 3.0
+  # Probability of drawing j from the large-rotation list (REFERENCE.md §6: 0.5 DW KITTI, 0.7 v2).
+  rotation_prob: float = 0.5
+  # A pair is "large rotation" when its |yaw| lies in this band (degrees).
+  rotation_min_deg: float = 15.0
+  rotation_max_deg: float = 45.0
+  # Evaluation: consecutive pairs of the sequence subsampled every `eval_frame_step` frames;
+  # per-sequence overrides as "09:2,10:3" (the authors' KITTI protocol).
+  eval_frame_step: int = 2
+  eval_frame_step_overrides: tuple[str, ...] = ("09:2", "10:3")
+  shuffle_buffer: int = 2048
+  prefetch: int = 2
+  num_parallel_calls: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+  """ResNet + SECOND-FPN + DepthNet (camera MLP/SE, depth and context heads)."""
+
+  backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50
+  # Width of the first ResNet stage (64 in torchvision); smaller for CPU presets.
+  base_width: int = 64
+  # Channels of each of the 4 FPN levels; concatenated -> 4 x fpn_channels at the output stride.
+  fpn_channels: int = 128
+  output_stride: int = 16  # 16 (paper), 8 or 4 (REFERENCE.md §2.1)
+  depth_net_channels: int = 512
+  num_depth_blocks: int = 3  # BasicBlocks in the depth branch
+  use_aspp: bool = True
+  aspp_dropout: float = 0.5
+  # "deformable": deformable conv v1 (bilinear gathers); "grouped": grouped 3x3 conv (DCN at init).
+  dcn: str = "deformable"
+  dcn_groups: int = 4
+  use_camera_se: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class LSSConfig:
+  """Depth bins, BEV grid and the crop the correlation sees."""
+
+  depth_min_m: float = 2.0
+  depth_max_m: float = 58.0
+  depth_step_m: float = 0.5
+  context_channels: int = 80  # C_B
+  # Full BEV grid, ego frame (x forward, y left): cell (i, j) covers
+  # [grid_min_x + i * cell, +cell) x [grid_min_y + j * cell, +cell).
+  grid_min_m: tuple[float, float] = (-51.2, -51.2)
+  cell_m: float = 0.8
+  grid_shape: tuple[int, int] = (128, 128)
+  z_range_m: tuple[float, float] = (-5.0, 3.0)
+  # Crop in cell indices of the full grid: x cells [crop_x0, crop_x0 + crop_shape[0]) etc.
+  # Paper: 32 x 64 ahead of the camera = x in [0, 25.6) m, y in [-25.6, 25.6) m.
+  crop_x0: int = 64
+  crop_y0: int = 32
+  crop_shape: tuple[int, int] = (32, 64)
+  # Splat implementation: "matmul" (fused, never forms C x D x h x w) or "segment_sum".
+  splat: str = "matmul"
+
+  @property
+  def num_depth_bins(self) -> int:
+    return int(round((self.depth_max_m - self.depth_min_m) / self.depth_step_m))
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrelationConfig:
+  max_shift: int = 3  # r; (2r + 1)^2 displacements
+  # True: pool the crop with an r-cell halo, correlate, keep the centre (no zero-padding artefacts
+  # at the crop border; BEV-ODOM2 style). False: zero padding at the crop border (v1 paper).
+  halo: bool = True
+  # Divide by C (a deviation from the authors' unnormalised op, REFERENCE.md §4 scale note).
+  normalize: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderConfig:
+  """Convs over the correlation volume -> flatten -> MLP -> (x, y) and (cos, sin) heads."""
+
+  conv_channels: tuple[int, ...] = (64, 32, 8)
+  conv_strides: tuple[int, ...] = (2, 1, 1)
+  use_batchnorm: bool = True  # BN + LeakyReLU after each conv (the authors' `use_leakyrelu_bn`)
+  mlp_width: int = 512
+  head_width: int = 64
+  max_dist_m: float = 4.0  # translation = tanh(.) * max_dist_m; keep > pair_max_dist_m
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  encoder: EncoderConfig = EncoderConfig()
+  lss: LSSConfig = LSSConfig()
+  correlation: CorrelationConfig = CorrelationConfig()
+  decoder: DecoderConfig = DecoderConfig()
+  # Compute dtype of convolutions/matmuls ("float32" or "bfloat16"); params stay float32.
+  dtype: str = "float32"
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+  # "relative": L1(R_pred^T R_gt - I) (authors' code); "absolute": L1(R_pred - R_gt) (paper eq. 5).
+  rotation_form: str = "relative"
+  rotation_weight: float = 10.0  # alpha
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  steps: int = 100_000
+  batch_size: int = 16  # global, in pairs
+  learning_rate: float = 1e-4
+  weight_decay: float = 1e-4  # coupled L2: add_decayed_weights then adam (REFERENCE.md §6)
+  # Exponential decay: lr * lr_decay ** (step / lr_decay_steps) (authors: 0.95 per epoch).
+  lr_decay: float = 0.95
+  lr_decay_steps: int = 1000
+  warmup_steps: int = 0
+  grad_clip_norm: float = 0.0  # 0: off
+  seed: int = 0
+  checkpoint_every: int = 1000
+  keep_checkpoints: int = 3
+  log_every: int = 50
+  eval_every: int = 0  # 0: only at the end
+  # Stop with a clear error on NaN/inf loss or gradients.
+  halt_on_nonfinite: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+  num_devices: int = 0  # 0: all visible devices
+  # Multi-host: empty / -1 means "from the environment" (SLURM, TPU, JAX_COORDINATOR_ADDRESS ...).
+  coordinator_address: str = ""
+  num_processes: int = -1
+  process_id: int = -1
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+  batch_size: int = 8
+  # Also run the classical OpenCV baseline and the mean-motion predictor.
+  baselines: bool = True
+  # Scale drift segments: consecutive stretches of this much GT path (paper eq. 6; our choice).
+  scale_segment_m: float = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  name: str = "paper"
+  data: DataConfig = DataConfig()
+  model: ModelConfig = ModelConfig()
+  loss: LossConfig = LossConfig()
+  train: TrainConfig = TrainConfig()
+  mesh: MeshConfig = MeshConfig()
+  eval: EvalConfig = EvalConfig()
+
+
+# ---------------------------------------------------------------------------------------------
+# Dict round trip and overrides.
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+  """Nested plain dict (tuples become lists), JSON-serialisable."""
+  return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+  return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+  """Converts `value` (from JSON or a command-line string) to the field type `tp`."""
+  origin = typing.get_origin(tp)
+  if dataclasses.is_dataclass(tp):
+    if not isinstance(value, dict):
+      raise ValueError(f"{where}: expected a mapping for {tp.__name__}, got {value!r}")
+    return from_dict(tp, value, where)
+  if origin is tuple:
+    args = typing.get_args(tp)
+    if isinstance(value, str):
+      value = [v.strip() for v in value.split(",") if v.strip()] if value.strip() else []
+    if not isinstance(value, (list, tuple)):
+      raise ValueError(f"{where}: expected a comma-separated list, got {value!r}")
+    if len(args) == 2 and args[1] is Ellipsis:
+      return tuple(_coerce(v, args[0], where) for v in value)
+    if len(value) != len(args):
+      raise ValueError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
+    return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+  if origin in (types.UnionType, typing.Union):
+    raise TypeError(f"{where}: union types are not supported in configs")
+  if tp is bool:
+    if isinstance(value, bool):
+      return value
+    if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+      return True
+    if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+      return False
+    raise ValueError(f"{where}: expected true/false, got {value!r}")
+  if tp is int:
+    if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+      raise ValueError(f"{where}: expected an integer, got {value!r}")
+    try:
+      return int(float(value)) if isinstance(value, str) and "e" in value.lower() else int(value)
+    except (TypeError, ValueError):
+      raise ValueError(f"{where}: expected an integer, got {value!r}") from None
+  if tp is float:
+    try:
+      return float(value)
+    except (TypeError, ValueError):
+      raise ValueError(f"{where}: expected a number, got {value!r}") from None
+  if tp is str:
+    return str(value)
+  raise TypeError(f"{where}: unsupported field type {tp!r}")
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
+  """Builds dataclass `cls` from a nested dict; unknown keys are an error."""
+  hints = _field_types(cls)
+  unknown = set(data) - set(hints)
+  if unknown:
+    raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(hints)}")
+  kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+  return cls(**kwargs)
+
+
+def replace(cfg: Any, key: str, value: Any) -> Any:
+  """Returns `cfg` with the dotted `key` set to `value` (coerced to the field's type)."""
+  head, _, rest = key.partition(".")
+  hints = _field_types(type(cfg))
+  if head not in hints:
+    raise ValueError(f"unknown config key {key!r}: {type(cfg).__name__} has {sorted(hints)}")
+  if rest:
+    sub = getattr(cfg, head)
+    if not dataclasses.is_dataclass(sub):
+      raise ValueError(f"unknown config key {key!r}: {head!r} is a leaf")
+    return dataclasses.replace(cfg, **{head: replace(sub, rest, value)})
+  if dataclasses.is_dataclass(hints[head]):
+    raise ValueError(f"config key {key!r} names a section; set one of its fields")
+  return dataclasses.replace(cfg, **{head: _coerce(value, hints[head], key)})
+
+
+def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
+  """Applies `["train.steps=100", "data.test_sequences=09,10"]`; unknown keys fail."""
+  for item in overrides:
+    key, sep, value = item.partition("=")
+    if not sep or not key.strip():
+      raise ValueError(f"override {item!r} is not of the form key=value")
+    cfg = replace(cfg, key.strip(), value.strip())
+  return cfg
+
+
+def config_hash(cfg: Any) -> str:
+  import hashlib
+
+  return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def eval_frame_step(data: DataConfig, sequence: str) -> int:
+  """The evaluation frame step of `sequence` (per-sequence overrides, else the default)."""
+  for item in data.eval_frame_step_overrides:
+    seq, sep, step = item.partition(":")
+    if not sep:
+      raise ValueError(f"data.eval_frame_step_overrides: {item!r} is not SEQ:STEP")
+    if seq.strip() == sequence:
+      return int(step)
+  return data.eval_frame_step

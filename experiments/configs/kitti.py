@@ -1,0 +1,87 @@
+"""Presets for `python -m experiments.kitti --config NAME`.
+
+`get_config(name)` returns a frozen `Config`; each variant edits the paper base in a few visible
+lines. Names:
+
+- `paper`: the paper's KITTI setup (ResNet-50, 384 x 1216, D = 112 over 2-58 m, C_B = 80,
+  128 x 128 BEV at 0.8 m cropped to 32 x 64, 7 x 7 correlation). For GPU/TPU.
+- `paper-crop24`, `paper-crop16`: ablation crops 24 x 64 and 16 x 64 (rows nearest the ego).
+- `paper-bev256`: ablation 256 x 256 at 0.2 m (x, y in [-25.6, 25.6)), D = 112 over 2-30 m.
+- `paper-corr9`: ablation 9 x 9 correlation.
+- `cpu`: the CPU default (the no-argument run), sized for a 2-core machine, <= 20 minutes.
+- `cpu-long`: the longer CPU run (<= 90 minutes) that is meant to meet the accuracy bar.
+- `smoke`: tiny, for tests and quick checks (well under 2 minutes end to end).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from bevodom_jax import config as config_lib
+
+PRESETS = ("cpu", "cpu-long", "smoke", "paper", "paper-crop24", "paper-crop16", "paper-bev256",
+           "paper-corr9")
+DEFAULT = "cpu"
+
+
+def _r(obj, **kw):
+  return dataclasses.replace(obj, **kw)
+
+
+def paper() -> config_lib.Config:
+  return config_lib.Config(name="paper")
+
+
+def _cpu_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
+  """A small network that learns fast per CPU-second (see README, "Presets")."""
+  return _r(
+      m,
+      encoder=_r(m.encoder, backbone="resnet18", base_width=16, fpn_channels=32, output_stride=8,
+                 depth_net_channels=64, num_depth_blocks=1, use_aspp=False, dcn="grouped"),
+      lss=_r(m.lss, depth_min_m=2.0, depth_max_m=34.0, depth_step_m=1.0, context_channels=32),
+      decoder=_r(m.decoder, conv_channels=(32, 16, 8), mlp_width=256, head_width=64),
+  )
+
+
+def get_config(name: str = DEFAULT) -> config_lib.Config:
+  base = paper()
+  m = base.model
+  if name == "paper":
+    return base
+  if name == "paper-crop24":
+    return _r(base, name=name, model=_r(m, lss=_r(m.lss, crop_x0=64, crop_shape=(24, 64))))
+  if name == "paper-crop16":
+    return _r(base, name=name, model=_r(m, lss=_r(m.lss, crop_x0=64, crop_shape=(16, 64))))
+  if name == "paper-bev256":
+    lss = _r(m.lss, grid_min_m=(-25.6, -25.6), cell_m=0.2, grid_shape=(256, 256), depth_max_m=30.0,
+             depth_step_m=0.25, crop_x0=128, crop_y0=64, crop_shape=(128, 128))
+    return _r(base, name=name, model=_r(m, lss=lss))
+  if name == "paper-corr9":
+    return _r(base, name=name, model=_r(m, correlation=_r(m.correlation, max_shift=4)))
+  if name in ("cpu", "cpu-long"):
+    cfg = _r(
+        base, name=name,
+        data=_r(base.data, image_hw=(96, 320), synthetic_frames=0),
+        model=_cpu_model(m),
+        train=_r(base.train, steps=2000 if name == "cpu" else 9000, batch_size=8,
+                 learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000, warmup_steps=100,
+                 grad_clip_norm=1.0, checkpoint_every=500, log_every=50),
+    )
+    return cfg
+  if name == "smoke":
+    mm = _cpu_model(m)
+    mm = _r(mm, encoder=_r(mm.encoder, base_width=8, fpn_channels=8, depth_net_channels=16),
+            lss=_r(mm.lss, depth_max_m=18.0, depth_step_m=2.0, context_channels=8,
+                   crop_shape=(16, 32), crop_y0=48),
+            decoder=_r(mm.decoder, conv_channels=(8, 8, 4), mlp_width=32, head_width=16))
+    return _r(
+        base, name=name,
+        data=_r(base.data, image_hw=(64, 192), train_sequences=("00",), test_sequences=("09",),
+                synthetic_frames=60, synthetic_root="runs/cache/synthetic-smoke",
+                eval_frame_step_overrides=(), eval_frame_step=1, shuffle_buffer=64),
+        model=mm,
+        train=_r(base.train, steps=20, batch_size=4, learning_rate=1e-3, checkpoint_every=10,
+                 log_every=5),
+        eval=_r(base.eval, batch_size=4),
+    )
+  raise ValueError(f"unknown config {name!r}; presets: {', '.join(PRESETS)}")
