@@ -1,0 +1,170 @@
+"""Lift-Splat: per-pixel depth distributions x context features -> sum-pooled BEV cells.
+
+Pure jnp functions. The geometry (which BEV cell each frustum point falls in) is computed in the
+graph from K and cam_to_ego, so it may differ per image, and carries no gradient; the features and
+depth probabilities get exact gradients (pooling is linear in them).
+
+Two splat implementations, selected by `LSSConfig.splat`, give the same result:
+- "matmul": segment_sum the depth probabilities into a per-image weight matrix
+  W[cell, pixel] = sum_d p[pixel, d] [cell(pixel, d) = cell], then one batched matmul W @ context.
+  Never forms the D x h x w x C lifted tensor; memory (cells + 1) x h x w per image.
+- "segment_sum": lift every frustum point (D x h x w x C, the outer product) and segment_sum the
+  points into cells. Simple; memory heavy.
+Out-of-window points go to one extra segment that is sliced off.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from bevodom_jax import geometry
+
+SPLATS = ("matmul", "segment_sum")
+
+
+def depth_bins(lss_cfg) -> jax.Array:
+  """f32[D] z-depths depth_min_m + depth_step_m * arange(D), D = lss_cfg.num_depth_bins."""
+  num = lss_cfg.num_depth_bins
+  if num <= 0:
+    raise ValueError(f"LSSConfig: depth_min_m={lss_cfg.depth_min_m}, depth_max_m="
+                     f"{lss_cfg.depth_max_m}, depth_step_m={lss_cfg.depth_step_m} give no depth bins")
+  return lss_cfg.depth_min_m + lss_cfg.depth_step_m * jnp.arange(num, dtype=jnp.float32)
+
+
+def _flat_cell_ids(points, *, grid_min, cell_size, grid_shape, z_range):
+  """i32[...] flat cell id ix * Y + iy of ego points f32[..., 3]; X * Y where out of grid / z range."""
+  num_x, num_y = grid_shape
+  ix, iy, valid = geometry.bev_cell_index(points, grid_min, cell_size, grid_shape)
+  z = points[..., 2]
+  valid = valid & (z >= z_range[0]) & (z < z_range[1])
+  return jnp.where(valid, ix * num_y + iy, num_x * num_y)
+
+
+def voxel_pool(points: jax.Array, features: jax.Array, *, grid_min: tuple[float, float],
+               cell_size: float, grid_shape: tuple[int, int],
+               z_range: tuple[float, float]) -> jax.Array:
+  """Sums point features into BEV cells.
+
+  Point n lands in cell (floor((x - grid_min[0]) / cell_size), floor((y - grid_min[1]) / cell_size))
+  when both indices are inside grid_shape and z_range[0] <= z < z_range[1]; others are dropped.
+
+  Args:
+    points: f32[N, 3] ego points (x, y, z).
+    features: f32[N, C].
+  Returns:
+    f32[X, Y, C], X, Y = grid_shape; empty cells are 0.
+  """
+  points = jnp.asarray(points, jnp.float32)
+  features = jnp.asarray(features)
+  if points.ndim != 2 or points.shape[1] != 3:
+    raise ValueError(f"lss.voxel_pool: expected points f32[N, 3], got {points.shape}")
+  if features.ndim != 2 or features.shape[0] != points.shape[0]:
+    raise ValueError(f"lss.voxel_pool: expected features [N={points.shape[0]}, C], got "
+                     f"{features.shape}")
+  num_x, num_y = grid_shape
+  ids = _flat_cell_ids(jax.lax.stop_gradient(points), grid_min=grid_min, cell_size=cell_size,
+                       grid_shape=grid_shape, z_range=z_range)  # [N]
+  pooled = jax.ops.segment_sum(features, ids, num_segments=num_x * num_y + 1)  # [X Y + 1, C]
+  return pooled[: num_x * num_y].reshape(num_x, num_y, features.shape[1])  # [X, Y, C]
+
+
+def _window(lss_cfg, halo: int):
+  """(x0, y0, X_w, Y_w): the crop widened by `halo`, in cell indices of the full grid."""
+  (num_x, num_y), (crop_x, crop_y) = lss_cfg.grid_shape, lss_cfg.crop_shape
+  if halo < 0:
+    raise ValueError(f"lss.lift_splat: halo must be >= 0, got {halo}")
+  if not (0 <= lss_cfg.crop_x0 and lss_cfg.crop_x0 + crop_x <= num_x and 0 <= lss_cfg.crop_y0
+          and lss_cfg.crop_y0 + crop_y <= num_y and crop_x > 0 and crop_y > 0):
+    raise ValueError(f"LSSConfig: crop x [{lss_cfg.crop_x0}, {lss_cfg.crop_x0 + crop_x}) y "
+                     f"[{lss_cfg.crop_y0}, {lss_cfg.crop_y0 + crop_y}) (crop_x0, crop_y0, crop_shape)"
+                     f" must lie inside grid_shape {lss_cfg.grid_shape}")
+  return lss_cfg.crop_x0 - halo, lss_cfg.crop_y0 - halo, crop_x + 2 * halo, crop_y + 2 * halo
+
+
+def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int], stride: int,
+                 lss_cfg, halo: int = 0) -> jax.Array:
+  """Cell of every frustum point in the (halo-widened) crop window.
+
+  Args:
+    K: f32[B, 3, 3] intrinsics of the network input.
+    cam_to_ego: f32[B, 4, 4].
+  Returns:
+    i32[B, D, h, w]: ix_w * Y_w + iy_w for window cell (ix_w, iy_w) = full-grid cell minus
+    (crop_x0 - halo, crop_y0 - halo); X_w * Y_w (the discarded segment) for points outside the full
+    grid, outside the window or outside z_range_m.
+  """
+  x0, y0, win_x, win_y = _window(lss_cfg, halo)
+  K = jax.lax.stop_gradient(jnp.asarray(K, jnp.float32))
+  cam_to_ego = jax.lax.stop_gradient(jnp.asarray(cam_to_ego, jnp.float32))
+  if K.ndim != 3 or K.shape[1:] != (3, 3) or cam_to_ego.shape != (K.shape[0], 4, 4):
+    raise ValueError(f"lss.bev_cell_ids: expected K f32[B, 3, 3] and cam_to_ego f32[B, 4, 4], got "
+                     f"{K.shape} and {cam_to_ego.shape}")
+  rays = geometry.frustum(image_hw, stride, depth_bins(lss_cfg))  # [D, h, w, 3]
+  points = geometry.frustum_points_ego(rays, K, cam_to_ego)  # [B, D, h, w, 3]
+  ix, iy, in_grid = geometry.bev_cell_index(points, lss_cfg.grid_min_m, lss_cfg.cell_m,
+                                            lss_cfg.grid_shape)
+  local_x, local_y = ix - x0, iy - y0
+  z = points[..., 2]
+  keep = (in_grid & (local_x >= 0) & (local_x < win_x) & (local_y >= 0) & (local_y < win_y)
+          & (z >= lss_cfg.z_range_m[0]) & (z < lss_cfg.z_range_m[1]))
+  return jnp.where(keep, local_x * win_y + local_y, win_x * win_y)  # [B, D, h, w]
+
+
+def lift(depth_probs: jax.Array, context: jax.Array) -> jax.Array:
+  """Outer product f32[B, D, h, w, C] = depth_probs[b, h, w, d] * context[b, h, w, c]."""
+  return jnp.einsum("bhwd,bhwc->bdhwc", depth_probs, context)  # [B, D, h, w, C]
+
+
+def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
+               image_hw: tuple[int, int], stride: int, lss_cfg, halo: int = 0) -> jax.Array:
+  """BEV of the crop: sum over frustum points in a cell of depth_probs[d] * context.
+
+  Args:
+    depth_probs: f32[B, h, w, D], h, w = ceil(image_hw / stride), D = lss_cfg.num_depth_bins.
+    context: f32[B, h, w, C].
+    K: f32[B, 3, 3]; cam_to_ego: f32[B, 4, 4].
+    image_hw, stride, lss_cfg, halo: static. The output covers full-grid cells
+      [crop_x0 - halo, crop_x0 + X_c + halo) x [crop_y0 - halo, crop_y0 + Y_c + halo); window cells
+      outside the full grid stay 0.
+  Returns:
+    f32[B, X_c + 2 halo, Y_c + 2 halo, C] (x forward index, y left index).
+  """
+  if lss_cfg.splat not in SPLATS:
+    raise ValueError(f"LSSConfig.splat: expected one of {SPLATS}, got {lss_cfg.splat!r}")
+  depth_probs = jnp.asarray(depth_probs, jnp.float32)
+  context = jnp.asarray(context, jnp.float32)
+  h, w = geometry.feature_hw(image_hw, stride)
+  num_depths = lss_cfg.num_depth_bins
+  if depth_probs.ndim != 4 or depth_probs.shape[1:] != (h, w, num_depths):
+    raise ValueError(f"lss.lift_splat: expected depth_probs f32[B, {h}, {w}, {num_depths}] (image "
+                     f"{image_hw} / stride {stride}, lss.num_depth_bins), got {depth_probs.shape}")
+  batch = depth_probs.shape[0]
+  if context.ndim != 4 or context.shape[:3] != (batch, h, w):
+    raise ValueError(f"lss.lift_splat: expected context f32[{batch}, {h}, {w}, C], got "
+                     f"{context.shape}")
+  channels = context.shape[-1]
+  _, _, win_x, win_y = _window(lss_cfg, halo)
+  num_cells = win_x * win_y
+  ids = bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg,
+                     halo=halo)  # [B, D, h, w]
+
+  if lss_cfg.splat == "matmul":
+    num_pixels = h * w
+    probs = jnp.moveaxis(depth_probs, -1, 1).reshape(batch, num_depths, num_pixels)  # [B, D, hw]
+    # Segment (cell, pixel) of the weight matrix, flattened.
+    segments = ids.reshape(batch, num_depths, num_pixels) * num_pixels + jnp.arange(num_pixels)
+
+    def weights_of(p, s):  # [D, hw], [D, hw] -> [cells + 1, hw]
+      flat = jax.ops.segment_sum(p.reshape(-1), s.reshape(-1),
+                                 num_segments=(num_cells + 1) * num_pixels)
+      return flat.reshape(num_cells + 1, num_pixels)
+
+    weights = jax.vmap(weights_of)(probs, segments)  # [B, cells + 1, hw]
+    ctx = context.reshape(batch, num_pixels, channels)  # [B, hw, C]
+    bev = jnp.einsum("bnp,bpc->bnc", weights, ctx)[:, :num_cells]  # [B, cells, C]
+  else:
+    lifted = lift(depth_probs, context).reshape(batch, -1, channels)  # [B, D h w, C]
+    pool = lambda f, s: jax.ops.segment_sum(f, s, num_segments=num_cells + 1)
+    bev = jax.vmap(pool)(lifted, ids.reshape(batch, -1))[:, :num_cells]  # [B, cells, C]
+  return bev.reshape(batch, win_x, win_y, channels)  # [B, X_w, Y_w, C]

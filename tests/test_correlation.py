@@ -1,0 +1,185 @@
+"""bevodom_jax.correlation against the NumPy twin (bevodom_jax/reference/correlation.py) under jit."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from bevodom_jax import correlation, geometry, lss
+from bevodom_jax.reference import correlation as ref
+
+IMPLS = ("slice", "roll")
+
+
+def _maps(seed, shape):
+  rng = np.random.default_rng(seed)
+  return (rng.standard_normal(shape).astype(np.float32),
+          rng.standard_normal(shape).astype(np.float32))
+
+
+def _jit(fn, max_shift, impl):
+  return jax.jit(functools.partial(fn, max_shift=max_shift, impl=impl))
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("shape,max_shift", [((1, 5, 6, 3), 0), ((2, 5, 6, 3), 1),
+                                             ((2, 7, 4, 2), 3), ((1, 3, 5, 2), 3),
+                                             ((1, 4, 4, 1), 5), ((2, 2, 3, 2), 8)])
+def test_local_correlation_matches_loop_twin(impl, shape, max_shift):
+  """Includes r = 0 and r > map size (every shifted index leaves the map: those channels are 0)."""
+  f1, f2 = _maps(0, shape)
+  got = np.asarray(_jit(correlation.local_correlation, max_shift, impl)(f1, f2))
+  want = ref.local_correlation_loops(f1, f2, max_shift)
+  assert got.shape == shape[:3] + ((2 * max_shift + 1) ** 2,)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(ref.local_correlation(f1, f2, max_shift), want, rtol=1e-12, atol=1e-12)
+
+
+def test_shift_zero_is_channel_dot_product_and_borders_are_zero():
+  f1, f2 = _maps(1, (2, 6, 5, 4))
+  corr = np.asarray(jax.jit(correlation.local_correlation, static_argnums=2)(f1, f2, 2))
+  np.testing.assert_allclose(corr[..., 12], np.sum(f1 * f2, -1), rtol=1e-5, atol=1e-6)
+  # Channel (dx, dy) = (-2, +2) -> k = 0 * 5 + 4: rows x < 2 and columns y >= 3 look outside.
+  assert not corr[:, :2, :, 4].any() and not corr[:, :, 3:, 4].any()
+  np.testing.assert_allclose(corr[:, 2, 0, 4], np.sum(f1[:, 2, 0] * f2[:, 0, 2], -1), rtol=1e-5)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("shape,max_shift", [((2, 12, 9, 4), 2), ((1, 5, 3, 2), 3),
+                                             ((2, 4, 6, 3), 0)])
+def test_halo_correlation_matches_twin(impl, shape, max_shift):
+  r = max_shift
+  f1, f2 = _maps(2, (shape[0], shape[1] + 2 * r, shape[2] + 2 * r, shape[3]))
+  got = np.asarray(_jit(correlation.halo_correlation, r, impl)(f1, f2))
+  want = ref.halo_correlation(f1, f2, r)
+  assert got.shape == shape[:3] + ((2 * r + 1) ** 2,)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  # The twin agrees with the zero-padded correlation of the whole map, cropped (any valid shift
+  # from the centre stays inside the halo map).
+  np.testing.assert_allclose(ref.local_correlation(f1, f2, r)[:, r:r + shape[1], r:r + shape[2]],
+                             want, rtol=1e-12, atol=1e-12)
+
+
+def test_halo_correlation_has_no_border_zeros():
+  """Unlike the zero-padded crop, the halo version sees real content at the crop border."""
+  f1, f2 = _maps(3, (1, 10, 10, 3))
+  halo = np.asarray(correlation.halo_correlation(jnp.asarray(f1), jnp.asarray(f2), 2))
+  padded = np.asarray(correlation.local_correlation(jnp.asarray(f1[:, 2:8, 2:8]),
+                                                    jnp.asarray(f2[:, 2:8, 2:8]), 2))
+  assert not padded[:, 0, :, 0].any() and np.all(halo[:, 0, :, 0] != 0)
+  np.testing.assert_allclose(halo[:, 2:4, 2:4], padded[:, 2:4, 2:4], rtol=1e-5, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# Real shapes under jit. Regression test: on jax 0.10.2 CPU, XLA's YNNPACK fusion miscompiles the
+# masked-multiply form `sum(f1 * roll(f2)) * mask` of a vmapped dynamic roll at these shapes
+# (correlation.py docstring); the default and both implementations must be right here.
+
+
+def _composed(fn, r, impl):
+  """The model's use: correlation / C, plus a layout round trip (channels-first and back)."""
+
+  def composed(f1, f2):
+    corr = fn(f1, f2, r, impl=impl) / f1.shape[-1]  # [B, X, Y, K]
+    return jnp.moveaxis(jnp.moveaxis(corr, -1, 1), 1, -1)
+
+  return jax.jit(composed)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_local_correlation_real_shape_composed(impl):
+  f1, f2 = _maps(4, (2, 128, 128, 8))
+  got = np.asarray(_composed(correlation.local_correlation, 3, impl)(f1, f2))
+  want = ref.local_correlation(f1, f2, 3) / 8
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_halo_correlation_real_shape_composed(impl):
+  f1, f2 = _maps(5, (2, 32 + 6, 64 + 6, 80))
+  got = np.asarray(_composed(correlation.halo_correlation, 3, impl)(f1, f2))
+  want = ref.halo_correlation(f1, f2, 3) / 80
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  plain = np.asarray(jax.jit(correlation.local_correlation, static_argnums=2)(f1, f2, 3))
+  np.testing.assert_allclose(plain, ref.local_correlation(f1, f2, 3), rtol=1e-5, atol=1e-4)
+
+
+def test_default_impl_is_slice():
+  assert correlation.DEFAULT_IMPL == "slice"
+
+
+@pytest.mark.parametrize("fn_name,shape", [("local_correlation", (2, 128, 128, 8)),
+                                           ("halo_correlation", (2, 38, 70, 80))])
+def test_default_impl_gradient_real_shape(fn_name, shape):
+  """Backward pass at real shapes: <d/df1 <g, corr>, h> = <g, corr(h, f2)> (bilinearity)."""
+  fn = getattr(correlation, fn_name)
+  twin = getattr(ref, fn_name)
+  f1, f2 = _maps(6, shape)
+  h1, h2 = _maps(7, shape)
+  out_shape = twin(f1[:, :, :, :1], f2[:, :, :, :1], 3).shape
+  g = np.random.default_rng(8).standard_normal(out_shape).astype(np.float32)
+  grad_fn = jax.jit(jax.grad(lambda a, b: jnp.sum(fn(a, b, 3) * g / a.shape[-1]), argnums=(0, 1)))
+  d1, d2 = (np.asarray(d, np.float64) for d in grad_fn(f1, f2))
+  scale = shape[-1]
+  np.testing.assert_allclose(np.sum(d1 * h1), np.sum(g * twin(h1, f2, 3)) / scale, rtol=1e-4)
+  np.testing.assert_allclose(np.sum(d2 * h2), np.sum(g * twin(f1, h2, 3)) / scale, rtol=1e-4)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_correlation_gradients(impl):
+  f1, f2 = _maps(9, (2, 5, 4, 3))
+  check_grads(_jit(correlation.local_correlation, 2, impl), (f1, f2), order=1, modes=("rev",),
+              atol=1e-2, rtol=1e-2)
+  h1, h2 = _maps(10, (1, 7, 6, 2))
+  check_grads(_jit(correlation.halo_correlation, 1, impl), (h1, h2), order=1, modes=("rev",),
+              atol=1e-2, rtol=1e-2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sign convention.
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_map_shifted_toward_smaller_x_peaks_at_negative_dx(impl):
+  """f2[x - k] = f1[x] (content moved k cells toward smaller x) -> peak at dx = -k."""
+  r, k, m = 3, 2, 1
+  f1, _ = _maps(11, (1, 24, 20, 6))
+  f2 = np.zeros_like(f1)
+  f2[:, : 24 - k, : 20 - m] = f1[:, k:, m:]  # f2[x - k, y - m] = f1[x, y]
+  corr = np.asarray(_jit(correlation.local_correlation, r, impl)(f1, f2)).sum((0, 1, 2))
+  dx, dy = correlation.displacements(r)[int(np.argmax(corr))]
+  assert (dx, dy) == (-k, -m)
+
+
+def test_forward_motion_peaks_at_minus_distance_in_cells():
+  """A static 3D scene seen from frame t and from frame t+1 after driving 1.6 m (2 cells) forward
+  and 0.8 m (1 cell) left: the BEV correlation peaks at (dx, dy) = (-2, -1)."""
+  rng = np.random.default_rng(12)
+  cell = 0.8
+  points_t = rng.uniform([0.0, -12.0, -1.0], [25.0, 12.0, 1.0], (4000, 3)).astype(np.float32)
+  features = rng.standard_normal((4000, 8)).astype(np.float32)
+  E_t = geometry.se3_from_3dof(5.0, -3.0, 0.4)
+  E_t1 = E_t @ geometry.se3_from_3dof(2 * cell, 1 * cell, 0.0)
+  T_t1_t = geometry.relative_pose(E_t, E_t1)  # T_{t+1<-t}
+  points_t1 = (np.c_[points_t, np.ones(4000)] @ T_t1_t.T)[:, :3].astype(np.float32)
+  pool = jax.jit(functools.partial(lss.voxel_pool, grid_min=(0.0, -12.8), cell_size=cell,
+                                   grid_shape=(32, 32), z_range=(-2.0, 2.0)))
+  bev_t, bev_t1 = pool(points_t, features)[None], pool(points_t1, features)[None]
+  corr = np.asarray(jax.jit(correlation.local_correlation, static_argnums=2)(bev_t, bev_t1, 3))
+  dx, dy = correlation.displacements(3)[int(np.argmax(corr.sum((0, 1, 2))))]
+  assert (dx, dy) == (-2, -1)
+
+
+def test_bad_inputs():
+  f1, f2 = _maps(13, (1, 4, 4, 2))
+  with pytest.raises(ValueError, match="equal shape"):
+    correlation.local_correlation(f1, f2[:, :3], 1)
+  with pytest.raises(ValueError, match="impl must be"):
+    correlation.local_correlation(f1, f2, 1, impl="fft")
+  with pytest.raises(ValueError, match="max_shift must be"):
+    correlation.local_correlation(f1, f2, -1)
+  with pytest.raises(ValueError, match="too small"):
+    correlation.halo_correlation(f1, f2, 2)
