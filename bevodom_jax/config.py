@@ -113,6 +113,9 @@ class DecoderConfig:
   conv_channels: tuple[int, ...] = (64, 32, 8)
   conv_strides: tuple[int, ...] = (2, 1, 1)
   use_batchnorm: bool = True  # BN + LeakyReLU after each conv (the authors' `use_leakyrelu_bn`)
+  # BN over the correlation channels before the first conv (not in the authors' code; R§4 scale
+  # note: sum-pooled BEV cells make the correlation scale scene-dependent).
+  input_batchnorm: bool = True
   mlp_width: int = 512
   head_width: int = 64
   max_dist_m: float = 4.0  # translation = tanh(.) * max_dist_m; keep > pair_max_dist_m

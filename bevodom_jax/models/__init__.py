@@ -1,0 +1,29 @@
+"""Learned parts of BEV-ODOM (Flax Linen) and `build_model(model_cfg)`."""
+
+from __future__ import annotations
+
+from bevodom_jax import config as config_lib
+from bevodom_jax.models.bevodom import BEVOdom, compute_dtype
+from bevodom_jax.models.depth_net import (ASPP, CameraSE, DeformableConv, DepthNet, camera_vector,
+                                          deform_conv)
+from bevodom_jax.models.fpn import SecondFPN
+from bevodom_jax.models.pose_decoder import PoseDecoder, pose_matrix, postprocess_heads
+from bevodom_jax.models.resnet import BasicBlock, Bottleneck, ResNet, stage_channels
+
+
+def build_model(model_cfg: config_lib.ModelConfig, *, bn_axis_name: str | None = None) -> BEVOdom:
+  """The BEV-ODOM module for `model_cfg` (see `BEVOdom` for the call signature).
+
+  `bn_axis_name`: passed to every BatchNorm (`axis_name`); "data" for the shard_map train step.
+  """
+  if not isinstance(model_cfg, config_lib.ModelConfig):
+    raise TypeError(f"build_model: expected a ModelConfig (cfg.model), got {type(model_cfg)}")
+  compute_dtype(model_cfg.dtype)  # validate early
+  return BEVOdom(model_cfg, bn_axis_name=bn_axis_name)
+
+
+__all__ = [
+    "ASPP", "BEVOdom", "BasicBlock", "Bottleneck", "CameraSE", "DeformableConv", "DepthNet",
+    "PoseDecoder", "ResNet", "SecondFPN", "build_model", "camera_vector", "compute_dtype",
+    "deform_conv", "pose_matrix", "postprocess_heads", "stage_channels",
+]

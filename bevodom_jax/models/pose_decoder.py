@@ -1,0 +1,84 @@
+"""Pose decoder (R§5.1 reconstruction of the v1 "CNNs + MLPs" head).
+
+    corr [B, X, Y, K] -> [input BN] -> convs 3x3 (replicate padding, strides conv_strides,
+    BN + LeakyReLU(0.01) if use_batchnorm else ReLU) -> flatten -> Dense(mlp_width) LeakyReLU
+    -> trans head: Dense(head_width) LeakyReLU Dense(2) -> tanh * max_dist_m         -> xy
+    -> rot head:   Dense(head_width) LeakyReLU Dense(2) -> tanh -> L2-normalise      -> cossin
+
+The output is T_{t+1<-t} (the GT convention): R = [[c, -s], [s, c]], t = (x, y).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+# torch F.normalize eps.
+NORMALIZE_EPS = 1e-12
+
+
+def postprocess_heads(xy_raw: jax.Array, rot_raw: jax.Array, max_dist_m: float) -> dict:
+  """Raw head outputs f32[B, 2] each -> {"xy": tanh * max_dist_m, "cossin": unit tanh}."""
+  xy = jnp.tanh(xy_raw.astype(jnp.float32)) * max_dist_m
+  rot = jnp.tanh(rot_raw.astype(jnp.float32))
+  norm = jnp.sqrt(jnp.sum(rot * rot, axis=-1, keepdims=True))
+  return {"xy": xy, "cossin": rot / jnp.maximum(norm, NORMALIZE_EPS)}
+
+
+def pose_matrix(pose: dict) -> jax.Array:
+  """{"xy", "cossin"} f32[B, 2] -> f32[B, 4, 4] SE(3) with R = R_z(yaw), t = (x, y, 0)."""
+  x, y = pose["xy"][:, 0], pose["xy"][:, 1]
+  c, s = pose["cossin"][:, 0], pose["cossin"][:, 1]
+  zero = jnp.zeros_like(c)
+  one = jnp.ones_like(c)
+  rows = [jnp.stack([c, -s, zero, x], -1), jnp.stack([s, c, zero, y], -1),
+          jnp.stack([zero, zero, one, zero], -1), jnp.stack([zero, zero, zero, one], -1)]
+  return jnp.stack(rows, axis=-2)  # [B, 4, 4]
+
+
+class PoseDecoder(nn.Module):
+  """`__call__(corr f32[B, X, Y, K], train=) -> {"xy": f32[B, 2], "cossin": f32[B, 2]}`."""
+
+  conv_channels: Sequence[int] = (64, 32, 8)
+  conv_strides: Sequence[int] = (2, 1, 1)
+  use_batchnorm: bool = True
+  input_batchnorm: bool = True
+  mlp_width: int = 512
+  head_width: int = 64
+  max_dist_m: float = 4.0
+  dtype: Any = jnp.float32
+  bn_axis_name: str | None = None
+
+  @nn.compact
+  def __call__(self, corr: jax.Array, *, train: bool) -> dict:
+    if len(self.conv_channels) != len(self.conv_strides):
+      raise ValueError(f"model.decoder: conv_channels {tuple(self.conv_channels)} and "
+                       f"conv_strides {tuple(self.conv_strides)} must have the same length")
+    if corr.ndim != 4:
+      raise ValueError(f"PoseDecoder: expected corr f32[B, X, Y, K], got shape {corr.shape}")
+    x = corr.astype(self.dtype)
+    if self.input_batchnorm:
+      # Correlation values are sums of products of sum-pooled BEV cells; their scale varies by
+      # orders of magnitude with the scene (R§4 scale note).
+      x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                       dtype=self.dtype, axis_name=self.bn_axis_name, name="input_bn")(x)
+    for index, (features, stride) in enumerate(zip(self.conv_channels, self.conv_strides)):
+      x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")  # replicate padding
+      x = nn.Conv(features, (3, 3), strides=(stride, stride), padding="VALID",
+                  use_bias=not self.use_batchnorm, dtype=self.dtype, name=f"conv{index}")(x)
+      if self.use_batchnorm:
+        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                         dtype=self.dtype, axis_name=self.bn_axis_name, name=f"bn{index}")(x)
+        x = nn.leaky_relu(x, 0.01)
+      else:
+        x = nn.relu(x)
+    x = x.reshape(x.shape[0], -1)  # [B, X' Y' C']
+    x = nn.leaky_relu(nn.Dense(self.mlp_width, dtype=self.dtype, name="fc1")(x), 0.01)
+    heads = {}
+    for head in ("trans", "rot"):
+      h = nn.leaky_relu(nn.Dense(self.head_width, dtype=self.dtype, name=f"{head}_fc1")(x), 0.01)
+      heads[head] = nn.Dense(2, dtype=self.dtype, name=f"{head}_fc2")(h)
+    return postprocess_heads(heads["trans"], heads["rot"], self.max_dist_m)

@@ -1,0 +1,358 @@
+"""Networks: shapes at the paper scale (traced), DCN vs its NumPy twin, camera SE, BN modes, and a
+real forward/backward/training check of the `smoke` model on CPU."""
+
+import dataclasses
+import functools
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from bevodom_jax import correlation
+from bevodom_jax import losses
+from bevodom_jax import models
+from bevodom_jax.reference import deform_conv as ref_deform_conv
+from experiments.configs import kitti as kitti_configs
+
+# KITTI-like camera (R§1.2) scaled to the network input; cam_to_ego as in DESIGN.md.
+CAM_TO_EGO = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], np.float32)
+
+
+def _camera(batch, image_hw, fx_scale=1.0):
+  height, width = image_hw
+  s = width / 1216.0
+  K = np.array([[707.09 * s * fx_scale, 0, (width - 1) / 2], [0, 707.09 * s * fx_scale,
+                 (height - 1) / 2], [0, 0, 1]], np.float32)
+  return np.repeat(K[None], batch, 0), np.repeat(CAM_TO_EGO[None], batch, 0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fast_compiles():
+  """XLA CPU spends ~30 s optimising the smoke model's init (per-param RNG); these tests check
+  values, not speed, so compile with most optimisations off (restored after this module)."""
+  previous = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield
+  jax.config.update("jax_disable_most_optimizations", previous)
+
+
+def _count(tree):
+  return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
+
+
+# ---------------------------------------------------------------------------------------------
+# Shapes.
+
+
+@pytest.mark.parametrize("depth,channels", [("resnet18", (16, 32, 64, 128)),
+                                            ("resnet34", (16, 32, 64, 128)),
+                                            ("resnet50", (64, 128, 256, 512))])
+def test_resnet_stages_have_ceil_sizes(depth, channels):
+  net = models.ResNet(depth, base_width=16)
+  images = jax.ShapeDtypeStruct((1, 70, 101, 3), jnp.float32)
+  out = jax.eval_shape(lambda x: net.init_with_output(jax.random.key(0), x, train=False)[0],
+                       images)
+  expected = [(1, -(-70 // s), -(-101 // s), c) for s, c in zip((4, 8, 16, 32), channels)]
+  assert [o.shape for o in out] == expected
+  assert tuple(models.stage_channels(depth, 16)) == channels
+
+
+@pytest.mark.parametrize("output_stride", [4, 8, 16])
+def test_fpn_aligns_odd_sizes_to_output_stride(output_stride):
+  image_hw = (70, 101)
+  levels = [jnp.ones((1, -(-70 // s), -(-101 // s), 4)) for s in (4, 8, 16, 32)]
+  fpn = models.SecondFPN(image_hw, fpn_channels=3, output_stride=output_stride)
+  out = jax.eval_shape(lambda l: fpn.init_with_output(jax.random.key(0), l, train=False)[0],
+                       levels)
+  assert out.shape == (1, -(-70 // output_stride), -(-101 // output_stride), 12)
+
+
+def test_fpn_rejects_bad_stride_and_level_sizes():
+  levels = [jnp.ones((1, 18, 26, 4)), jnp.ones((1, 9, 13, 4)), jnp.ones((1, 5, 7, 4)),
+            jnp.ones((1, 3, 4, 4))]
+  with pytest.raises(ValueError, match="output_stride"):
+    models.SecondFPN((70, 101), 3, 32).init(jax.random.key(0), levels, train=False)
+  with pytest.raises(ValueError, match="level C2"):
+    models.SecondFPN((80, 101), 3, 16).init(jax.random.key(0), levels, train=False)
+
+
+def test_paper_forward_shapes_traced():
+  """`paper` preset at batch 2, traced only (R§9 shapes in channels-last layout)."""
+  cfg = kitti_configs.get_config("paper")
+  model = models.build_model(cfg.model)
+  batch = 2
+  height, width = cfg.data.image_hw
+  images = jax.ShapeDtypeStruct((batch, 2, height, width, 3), jnp.float32)
+  K = jax.ShapeDtypeStruct((batch, 3, 3), jnp.float32)
+  cam_to_ego = jax.ShapeDtypeStruct((batch, 4, 4), jnp.float32)
+  rngs = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
+  variables = jax.eval_shape(functools.partial(model.init, train=False), rngs, images, K,
+                             cam_to_ego)
+  (pose, aux), state = jax.eval_shape(
+      functools.partial(model.apply, train=False, capture_intermediates=True,
+                        mutable=["intermediates"]), variables, images, K, cam_to_ego)
+  inter = state["intermediates"]
+  levels = inter["backbone"]["__call__"][0]
+  assert [l.shape for l in levels] == [(4, 96, 304, 256), (4, 48, 152, 512), (4, 24, 76, 1024),
+                                       (4, 12, 38, 2048)]
+  assert inter["neck"]["__call__"][0].shape == (4, 24, 76, 512)
+  assert inter["depth_net"]["reduce_conv"]["__call__"][0].shape == (4, 24, 76, 512)
+  assert aux["depth_probs"].shape == (2, 2, 24, 76, 112)
+  assert aux["context"].shape == (2, 2, 24, 76, 80)
+  r = cfg.model.correlation.max_shift
+  assert cfg.model.correlation.halo and r == 3
+  assert aux["bev"].shape == (2, 2, 32 + 2 * r, 64 + 2 * r, 80)
+  assert aux["corr"].shape == (2, 32, 64, 49)
+  decoder = inter["decoder"]
+  assert decoder["conv0"]["__call__"][0].shape == (2, 16, 32, 64)
+  assert decoder["conv1"]["__call__"][0].shape == (2, 16, 32, 32)
+  assert decoder["conv2"]["__call__"][0].shape == (2, 16, 32, 8)
+  assert decoder["fc1"]["__call__"][0].shape == (2, 512)
+  assert pose["xy"].shape == (2, 2) and pose["cossin"].shape == (2, 2)
+  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((pose, aux)))
+  params = variables["params"]
+  assert _count(params["backbone"]) == 23_508_032  # torchvision ResNet-50 without the fc
+  assert "offset_conv" in params["depth_net"]["dcn"] and "aspp" in params["depth_net"]
+  # Training mode traces too (dropout rng, batch_stats update).
+  _, updates = jax.eval_shape(
+      functools.partial(model.apply, train=True, mutable=["batch_stats"],
+                        rngs={"dropout": jax.random.key(2)}), variables, images, K, cam_to_ego)
+  assert jax.tree.structure(updates["batch_stats"]) == jax.tree.structure(
+      variables["batch_stats"])
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs():
+  cfg = kitti_configs.get_config("smoke")
+  model = models.build_model(dataclasses.replace(cfg.model, dtype="bfloat16"))
+  images = jax.ShapeDtypeStruct((1, 2, *cfg.data.image_hw, 3), jnp.float32)
+  K = jax.ShapeDtypeStruct((1, 3, 3), jnp.float32)
+  cam_to_ego = jax.ShapeDtypeStruct((1, 4, 4), jnp.float32)
+  variables = jax.eval_shape(functools.partial(model.init, train=False), jax.random.key(0),
+                             images, K, cam_to_ego)
+  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(variables))
+  (pose, aux), state = jax.eval_shape(
+      functools.partial(model.apply, train=False, capture_intermediates=True,
+                        mutable=["intermediates"]), variables, images, K, cam_to_ego)
+  assert state["intermediates"]["neck"]["__call__"][0].dtype == jnp.bfloat16
+  assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((pose, aux)))
+
+
+def test_build_model_rejects_bad_config():
+  cfg = kitti_configs.get_config("smoke").model
+  with pytest.raises(ValueError, match="model.dtype"):
+    models.build_model(dataclasses.replace(cfg, dtype="float16"))
+  bad = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, backbone="resnet101"))
+  images = jnp.zeros((1, 2, 64, 192, 3))
+  K, cam_to_ego = _camera(1, (64, 192))
+  with pytest.raises(ValueError, match="model.encoder.backbone"):
+    models.build_model(bad).init(jax.random.key(0), images, K, cam_to_ego, train=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Deformable convolution.
+
+
+def test_deform_conv_matches_numpy_twin():
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(2, 5, 6, 4)).astype(np.float32)
+  kernel = rng.normal(size=(3, 3, 2, 6)).astype(np.float32)
+  offsets = rng.normal(0, 1.5, size=(2, 5, 6, 18)).astype(np.float32)
+  offsets[0, 0, 0] = [-3.0, 7.5] * 9  # every tap outside the map
+  offsets[1, 2, 3, :4] = [1.0, -1.0, 0.0, 2.0]  # integer offsets (no interpolation)
+  out = jax.jit(functools.partial(models.deform_conv, groups=2))(x, offsets, kernel)
+  ref = ref_deform_conv.deform_conv(x, offsets, kernel, groups=2)
+  np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(out)[0, 0, 0], 0.0, atol=1e-6)
+
+
+def test_deformable_conv_zero_offsets_equal_grouped_conv():
+  x = jax.random.normal(jax.random.key(0), (2, 7, 9, 8))
+  dcn = models.DeformableConv(8, groups=4, deformable=True)
+  variables = dcn.init(jax.random.key(1), x)
+  offset_params = variables["params"]["offset_conv"]
+  assert all(np.all(np.asarray(p) == 0) for p in jax.tree.leaves(offset_params))
+  grouped = models.DeformableConv(8, groups=4, deformable=False)
+  grouped_vars = {"params": {"kernel": variables["params"]["kernel"]}}
+  out_dcn = jax.jit(dcn.apply)(variables, x)
+  out_grouped = jax.jit(grouped.apply)(grouped_vars, x)
+  np.testing.assert_allclose(np.asarray(out_dcn), np.asarray(out_grouped), rtol=1e-5, atol=1e-5)
+  # The grouped conv really is grouped: it matches the NumPy twin at zero offsets.
+  ref = ref_deform_conv.deform_conv(x, np.zeros((2, 7, 9, 18)), variables["params"]["kernel"], 4)
+  np.testing.assert_allclose(np.asarray(out_grouped), ref, rtol=1e-5, atol=1e-5)
+  # Offsets are learnable: the offset conv gets a nonzero gradient at the zero init.
+  grads = jax.jit(jax.grad(lambda v: jnp.sum(dcn.apply(v, x) ** 2)))(variables)
+  assert float(jnp.abs(grads["params"]["offset_conv"]["kernel"]).sum()) > 0
+
+
+def test_deformable_conv_offset_moves_sampling():
+  """A constant offset dy = +1 on every tap equals the grouped conv of the map shifted up one row
+  (zeros entering at the bottom; row 0 differs: there the shifted map's padding hides x[0]);
+  dy = +0.5 averages the two."""
+  x = jax.random.normal(jax.random.key(3), (1, 6, 5, 4))
+  kernel = jax.random.normal(jax.random.key(4), (3, 3, 2, 4))
+  shift = np.zeros((1, 6, 5, 18), np.float32)
+  shift[..., 0::2] = 1.0
+  moved = jax.jit(functools.partial(models.deform_conv, groups=2))(x, shift, kernel)
+  x_up = jnp.concatenate([x[:, 1:], jnp.zeros_like(x[:, :1])], axis=1)
+  plain = functools.partial(models.deform_conv, groups=2)
+  np.testing.assert_allclose(np.asarray(moved)[:, 1:],
+                             np.asarray(plain(x_up, 0 * shift, kernel))[:, 1:], rtol=1e-5,
+                             atol=1e-5)
+  half = plain(x, 0.5 * shift, kernel)
+  np.testing.assert_allclose(np.asarray(half), 0.5 * np.asarray(plain(x, 0 * shift, kernel))
+                             + 0.5 * np.asarray(moved), rtol=1e-5, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera SE and BatchNorm.
+
+
+def test_camera_vector_by_hand():
+  K = np.array([[[100.0, 0, 47.5], [0, 120.0, 31.5], [0, 0, 1]]], np.float32)
+  vec = np.asarray(models.camera_vector(K, CAM_TO_EGO[None], (64, 96)))
+  np.testing.assert_allclose(vec[0, :4], [100 / 96, 120 / 64, 47.5 / 96 - 0.5, 31.5 / 64 - 0.5],
+                             rtol=1e-6, atol=1e-7)
+  np.testing.assert_allclose(vec[0, 4:], CAM_TO_EGO[:3, :4].reshape(-1))
+
+
+@pytest.mark.parametrize("use_camera_se", [True, False])
+def test_camera_se_changes_features_with_K(use_camera_se):
+  """Same image features, different fx: the outputs differ iff the camera SE is on, also in train
+  mode where the authors' BatchNorm1d zeroed the camera input (R§2.2)."""
+  net = models.DepthNet((32, 48), depth_bins=5, context_channels=3, mid_channels=8,
+                        num_depth_blocks=1, use_aspp=False, dcn="grouped",
+                        use_camera_se=use_camera_se)
+  feature = jax.random.normal(jax.random.key(0), (1, 4, 6, 12))
+  features = jnp.concatenate([feature, feature])
+  K_a, cam_to_ego = _camera(1, (32, 48))
+  K_b, _ = _camera(1, (32, 48), fx_scale=1.3)
+  K_same = np.concatenate([K_a, K_a])
+  K_diff = np.concatenate([K_a, K_b])
+  cam_to_ego = np.concatenate([cam_to_ego, cam_to_ego])
+  variables = jax.jit(functools.partial(net.init, train=False))(jax.random.key(1), features,
+                                                                  K_same, cam_to_ego)
+  for train in (False, True):
+    apply = jax.jit(functools.partial(net.apply, train=train,
+                                      mutable=["batch_stats"] if train else False))
+    out_same = apply(variables, features, K_same, cam_to_ego)
+    out_diff = apply(variables, features, K_diff, cam_to_ego)
+    if train:
+      out_same, out_diff = out_same[0], out_diff[0]
+    for same, diff in zip(out_same, out_diff):
+      np.testing.assert_allclose(np.asarray(same[0]), np.asarray(same[1]), rtol=1e-6, atol=1e-6)
+      gap = float(jnp.max(jnp.abs(diff[0] - diff[1])))
+      if use_camera_se:
+        assert gap > 1e-3, (train, gap)
+      else:
+        assert gap < 1e-6, (train, gap)
+
+
+def test_batchnorm_train_vs_eval():
+  block = models.BasicBlock(8, stride=2)
+  x = jax.random.normal(jax.random.key(0), (3, 8, 8, 4))
+  variables = jax.jit(functools.partial(block.init, train=False))(jax.random.key(1), x)
+  apply_eval = jax.jit(functools.partial(block.apply, train=False))
+  apply_train = jax.jit(functools.partial(block.apply, train=True, capture_intermediates=True,
+                                          mutable=["batch_stats", "intermediates"]))
+  # Eval: running statistics, so each example is independent of the rest of the batch.
+  eval_full = apply_eval(variables, x)
+  np.testing.assert_allclose(np.asarray(eval_full[:1]), np.asarray(apply_eval(variables, x[:1])),
+                             rtol=1e-5, atol=1e-6)
+  # Train: batch statistics, so example 0 depends on the others.
+  train_full, state = apply_train(variables, x)
+  train_one, _ = apply_train(variables, x[:1])
+  assert float(jnp.max(jnp.abs(train_full[:1] - train_one))) > 1e-3
+  # Running mean update with flax momentum 0.9 (torch 0.1): new = 0.9 * 0 + 0.1 * batch mean.
+  conv1 = state["intermediates"]["conv1"]["__call__"][0]
+  np.testing.assert_allclose(np.asarray(state["batch_stats"]["bn1"]["mean"]),
+                             0.1 * np.asarray(jnp.mean(conv1, axis=(0, 1, 2))), rtol=1e-4,
+                             atol=1e-6)
+  # With the updated statistics, eval outputs change.
+  updated = {"params": variables["params"], "batch_stats": state["batch_stats"]}
+  assert float(jnp.max(jnp.abs(apply_eval(updated, x) - eval_full))) > 1e-4
+
+
+# ---------------------------------------------------------------------------------------------
+# The smoke model, actually run.
+
+
+@pytest.fixture(scope="module")
+def smoke():
+  cfg = kitti_configs.get_config("smoke")
+  model = models.build_model(cfg.model)
+  batch = 2
+  rng = np.random.default_rng(0)
+  images = rng.normal(size=(batch, 2, *cfg.data.image_hw, 3)).astype(np.float32)
+  K, cam_to_ego = _camera(batch, cfg.data.image_hw)
+  target = np.array([[1.2, 0.1, 0.05], [0.6, -0.2, -0.1]], np.float32)
+  variables = jax.jit(functools.partial(model.init, train=False))(jax.random.key(0), images, K,
+                                                                    cam_to_ego)
+  return cfg, model, variables, (images, K, cam_to_ego, target)
+
+
+def test_smoke_eval_forward(smoke):
+  cfg, model, variables, (images, K, cam_to_ego, _) = smoke
+  apply = jax.jit(functools.partial(model.apply, train=False))
+  pose, aux = apply(variables, images, K, cam_to_ego)
+  h, w = 64 // 8, 192 // 8
+  assert aux["depth_probs"].shape == (2, 2, h, w, cfg.model.lss.num_depth_bins)
+  np.testing.assert_allclose(np.asarray(aux["depth_probs"].sum(-1)), 1.0, rtol=1e-5)
+  r = cfg.model.correlation.max_shift
+  assert aux["bev"].shape == (2, 2, 16 + 2 * r, 32 + 2 * r, cfg.model.lss.context_channels)
+  assert aux["corr"].shape == (2, 16, 32, (2 * r + 1) ** 2)
+  # The frustum reaches the crop: the BEV maps are not empty.
+  assert float(jnp.abs(aux["bev"]).sum()) > 0
+  assert np.all(np.abs(np.asarray(pose["xy"])) <= cfg.model.decoder.max_dist_m)
+  np.testing.assert_allclose(np.linalg.norm(np.asarray(pose["cossin"]), axis=-1), 1.0, rtol=1e-5)
+  for leaf in jax.tree.leaves((pose, aux)):
+    assert np.all(np.isfinite(np.asarray(leaf)))
+  # Wiring: corr = correlation(frame t, frame t+1) / C, and frame t is index 0 of each pair
+  # (swapping the frames swaps the BEV maps; eval-mode BN makes images independent).
+  channels = aux["bev"].shape[-1]
+  expected = correlation.halo_correlation(aux["bev"][:, 0], aux["bev"][:, 1], r) / channels
+  np.testing.assert_allclose(np.asarray(aux["corr"]), np.asarray(expected), rtol=1e-5, atol=1e-7)
+  _, aux_swapped = apply(variables, images[:, ::-1], K, cam_to_ego)
+  np.testing.assert_allclose(np.asarray(aux_swapped["bev"]), np.asarray(aux["bev"][:, ::-1]),
+                             rtol=1e-4, atol=1e-6)
+  assert float(jnp.abs(aux["bev"][:, 0] - aux["bev"][:, 1]).max()) > 1e-4
+
+
+def test_smoke_forward_backward_trains(smoke):
+  """Finite, nonzero gradients in every part (also through the lift-splat into the depth head) and
+  the loss falls over a few Adam steps on one fixed batch."""
+  cfg, model, variables, (images, K, cam_to_ego, target) = smoke
+  optimizer = optax.adam(1e-4)
+
+  def loss_fn(params, batch_stats):
+    (pose, _), updates = model.apply({"params": params, "batch_stats": batch_stats}, images, K,
+                                     cam_to_ego, train=True, mutable=["batch_stats"])
+    loss, _ = losses.pose_loss(pose, target, cfg.loss)
+    return loss, updates["batch_stats"]
+
+  @jax.jit
+  def step(params, batch_stats, opt_state):
+    (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch_stats)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), batch_stats, opt_state, loss, grads
+
+  params, batch_stats = variables["params"], variables["batch_stats"]
+  opt_state = optimizer.init(params)
+  history = []
+  for i in range(8):
+    params, batch_stats, opt_state, loss, grads = step(params, batch_stats, opt_state)
+    history.append(float(loss))
+    if i == 0:
+      flat = flax.traverse_util.flatten_dict(grads, sep="/")
+      assert all(np.all(np.isfinite(np.asarray(g))) for g in flat.values())
+      for part in ("backbone", "neck", "depth_net/depth_conv", "depth_net/context_conv",
+                   "depth_net/depth_se", "decoder"):
+        norm = sum(float(jnp.sum(g**2)) for k, g in flat.items() if k.startswith(part))
+        assert norm > 0, part
+  assert all(np.isfinite(history))
+  assert history[-1] < 0.8 * history[0], history
+  # Eval mode after training uses the updated running statistics.
+  assert not np.allclose(np.asarray(batch_stats["backbone"]["stem_bn"]["mean"]),
+                         np.asarray(variables["batch_stats"]["backbone"]["stem_bn"]["mean"]))
