@@ -581,6 +581,7 @@ class Renderer:
     order, rects, zmin = self._visible_boxes(boxes, rot, centre)
     lo_rel = (boxes.lo - centre).astype(np.float32)  # [B, 3] box bounds relative to the camera
     hi_rel = (boxes.hi - centre).astype(np.float32)
+    entry_axis = np.zeros((h, w), np.int8)  # axis of the face each box pixel is seen through
     inv3 = inv.reshape(3, h, w)
     for b in order:
       r0, r1, c0, c1 = rects[b]
@@ -590,11 +591,15 @@ class Renderer:
       ia = inv3[:, r0:r1, c0:c1]  # [3, h', w'] slab test
       ta = lo_rel[b][:, None, None] * ia
       tb = hi_rel[b][:, None, None] * ia
-      t_near = np.minimum(ta, tb).max(axis=0)
+      t_in = np.minimum(ta, tb)  # slab entries per axis; the ray enters the box at their max
+      in01 = np.maximum(t_in[0], t_in[1])
+      t_near = np.maximum(in01, t_in[2])
       t_far = np.maximum(ta, tb).min(axis=0)
       hit = (t_near <= t_far) & (t_near > NEAR_M) & (t_near < dreg)
       np.copyto(dreg, t_near, where=hit)
       np.copyto(obj[r0:r1, c0:c1], b, where=hit)
+      axis = np.where(t_in[2] > in01, np.int8(2), (t_in[1] > t_in[0]).view(np.int8))
+      np.copyto(entry_axis[r0:r1, c0:c1], axis, where=hit)
 
     depth_f, obj_f = depth.reshape(-1), obj.reshape(-1)
     finite = depth_f < np.inf
@@ -608,7 +613,8 @@ class Renderer:
     unfogged = None
     if solid.size:
       src[solid], scale[solid], unfogged = self._shade_boxes(
-          boxes, lo_rel, hi_rel, obj_f[solid], rays[:, solid], depth_f[solid], centre)
+          boxes, lo_rel, hi_rel, obj_f[solid], entry_axis.reshape(-1)[solid], rays[:, solid],
+          depth_f[solid], centre)
       unfogged = solid[unfogged]
     # Distance fog into the horizon colour (the sky gets its own colour below).
     trans = np.exp(np.where(finite, depth_f, np.float32(0.0)) * self.ray_norm *
@@ -775,29 +781,25 @@ class Renderer:
     return src, scale
 
   def _shade_boxes(self, boxes: Boxes, lo_rel: np.ndarray, hi_rel: np.ndarray, ids: np.ndarray,
-                   rays: np.ndarray, t: np.ndarray, centre: np.ndarray
+                   axis: np.ndarray, rays: np.ndarray, t: np.ndarray, centre: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(palette index i32[n], scale f32[n], indices of unlit/unfogged FLAT pixels) of box pixels."""
+    """(palette index i32[n], scale f32[n], indices of unlit/unfogged FLAT pixels) of box pixels.
+
+    `axis` i8[n] is the axis of the face each ray entered through (from the slab test); the ray
+    enters the high face when it travels towards -axis.
+    """
     n = ids.size
     world = self.world
-    p = t * rays  # [3, n] hit points relative to the camera
-    lo = np.take(np.ascontiguousarray(lo_rel.T), ids, axis=1)  # [3, n]
-    hi = np.take(np.ascontiguousarray(hi_rel.T), ids, axis=1)
-    # The face hit: the axis whose nearer bound plane the point lies on (ties: lower axis).
-    d_lo = p - lo  # >= 0 up to rounding: the point is on the box surface
-    d_hi = hi - p
-    on_hi = d_hi < d_lo
-    d = np.minimum(d_lo, d_hi)
-    ax0 = (d[0] <= d[1]) & (d[0] <= d[2])
-    ax1 = ~ax0 & (d[1] <= d[2])
-    vertical = ax0 | ax1
-    face = np.where(ax0, np.where(on_hi[0], 3, 0), np.where(ax1, np.where(on_hi[1], 4, 1),
-                                                           np.where(on_hi[2], 5, 2)))
+    px, py, pz = t * rays[0], t * rays[1], t * rays[2]  # hit points relative to the camera
+    ax0 = axis == 0
+    vertical = axis < 2
+    ray_on_axis = np.where(ax0, rays[0], np.where(vertical, rays[1], rays[2]))
+    face = axis + np.int8(3) * (ray_on_axis < 0).view(np.int8)  # 0-2: low faces, 3-5: high
     kind = np.take(boxes.kind, ids)
-    z = p[2] + np.float32(centre[2])  # height above the ground
-    below_top = d_hi[2]  # metres under the box top
+    z = pz + np.float32(centre[2])  # height above the ground
+    below_top = np.take(hi_rel[:, 2], ids) - pz  # metres under the box top
     # Facade coordinates: horizontal offset from the box corner (y on x-faces, x otherwise).
-    along = np.where(ax0, d_lo[1], d_lo[0])
+    along = np.where(ax0, py - np.take(lo_rel[:, 1], ids), px - np.take(lo_rel[:, 0], ids))
     # Detail texture: the 16 cm tile in box coordinates (level 2 beyond 50 m against aliasing);
     # a per-box offset decorrelates neighbouring boxes.
     offset = (np.arange(len(boxes), dtype=np.float32) * np.float32(37.3))
@@ -831,7 +833,8 @@ class Renderer:
     car = kind == CAR
     if car.any():
       cabin = car & (param[0] > 0.5)
-      src[cabin & vertical & (d_lo[2] > 0.05) & (below_top > 0.08)] = CAR_GLASS  # windows
+      above_bottom = pz - np.take(lo_rel[:, 2], ids)
+      src[cabin & vertical & (above_bottom > 0.05) & (below_top > 0.08)] = CAR_GLASS  # windows
       src[car & ~cabin & (z < 0.3)] = WHEEL
     canopy = np.flatnonzero(kind == CANOPY)
     if canopy.size:
@@ -1193,7 +1196,11 @@ def _scene(seed: int, image_size: tuple[int, int]):
 
 
 def render_frames(task: dict) -> tuple[str, int, float]:
-  """Renders frames task["frames"] of one sequence into task["dir"]/image_2 (one PNG each)."""
+  """Renders frames task["frames"] of one sequence into task["dir"]/image_2 (one PNG each).
+
+  Returns (sequence, frames rendered, CPU seconds of this process): frames per CPU-second is the
+  per-core speed whatever else shares the machine.
+  """
   p = task["params"]
   renderer = _scene(p["seed"], tuple(p["image_size"]))
   tkey = (p["sequence"], p["frames"], p["shake"], p["exposure"])
@@ -1203,14 +1210,14 @@ def render_frames(task: dict) -> tuple[str, int, float]:
     _WORKER["traj"][tkey] = (traj, cam_poses(traj, tuple(p["image_size"]))[0])
   traj, cam2_to_world = _WORKER["traj"][tkey]
   image_dir = os.path.join(task["dir"], "image_2")
-  start = time.perf_counter()
+  start = time.process_time()
   for i in task["frames"]:
     image = render_image(renderer, cam2_to_world[i], traj.gain[i], p["seed"], int(p["sequence"]), i)
     ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), _PNG_FLAGS)
     if not ok:
       raise RuntimeError(f"PNG encoding failed for frame {i} of sequence {p['sequence']}")
     kitti_layout.write_atomic(os.path.join(image_dir, f"{i:06d}.png"), png.tobytes())
-  return p["sequence"], len(task["frames"]), time.perf_counter() - start
+  return p["sequence"], len(task["frames"]), time.process_time() - start
 
 
 def render_image(renderer: Renderer, cam2_to_world: np.ndarray, gain: float, seed: int,
@@ -1283,7 +1290,6 @@ def generate(out_dir: str, sequences=SEQUENCES, frames: int | None = None, seed:
   chunk = 25
   tasks = [dict(params=j["params"], dir=j["partial"], frames=j["todo"][k:k + chunk])
            for j in jobs.values() for k in range(0, len(j["todo"]), chunk)]
-  # Long sequences first so that the pool ends together.
   total_frames = sum(len(t["frames"]) for t in tasks)
   busy = 0.0
   wall0 = time.perf_counter()
