@@ -1273,6 +1273,10 @@ def generate(out_dir: str, sequences=SEQUENCES, frames: int | None = None, seed:
     if isinstance(state, dict) and not overwrite:
       raise ValueError(f"{final}: already generated with {state}, requested {params}; use another "
                        "--out, delete it, or pass overwrite=True")
+    if os.path.isdir(final) and not os.path.isfile(os.path.join(final, _PARAMS_FILE)):
+      # Never replace a sequence this generator did not write (e.g. a real KITTI root).
+      raise ValueError(f"{final}: exists and was not written by data_prep.synthetic (no "
+                       f"{_PARAMS_FILE}); refusing to replace it; use another --out")
     partial = os.path.join(seq_root, f".{name}.partial")
     try:
       with open(os.path.join(partial, _PARAMS_FILE)) as f:

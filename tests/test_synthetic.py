@@ -359,6 +359,14 @@ def test_resume_atomic_and_parameter_check(tmp_path, monkeypatch):
   S.generate(out, ["01"], frames=4, workers=1, progress=False, overwrite=True, _image_size=(155, 47))
   assert len(kl.load_sequence(out, "01", require_poses=True).image_paths) == 4
 
+  # A sequence folder the generator did not write (say, real KITTI) is never replaced.
+  foreign = os.path.join(out, "sequences", "05", "image_2")
+  os.makedirs(foreign)
+  with pytest.raises(ValueError, match=r"sequences.05: exists and was not written by"):
+    S.generate(out, ["05"], frames=3, workers=1, progress=False, overwrite=True,
+               _image_size=(155, 47))
+  assert os.path.isdir(foreign)
+
 
 def test_cli_with_two_workers(tmp_path):
   out = str(tmp_path / "root")
