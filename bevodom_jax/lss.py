@@ -4,13 +4,21 @@ Pure jnp functions. The geometry (which BEV cell each frustum point falls in) is
 graph from K and cam_to_ego, so it may differ per image, and carries no gradient; the features and
 depth probabilities get exact gradients (pooling is linear in them).
 
-Two splat implementations, selected by `LSSConfig.splat`, give the same result:
+Splat implementations, selected by `LSSConfig.splat`, give the same result:
 - "matmul": segment_sum the depth probabilities into a per-image weight matrix
   W[cell, pixel] = sum_d p[pixel, d] [cell(pixel, d) = cell], then one batched matmul W @ context.
   Never forms the D x h x w x C lifted tensor; memory (cells + 1) x h x w per image.
 - "segment_sum": lift every frustum point (D x h x w x C, the outer product) and segment_sum the
   points into cells. Simple; memory heavy.
-Out-of-window points go to one extra segment that is sliced off.
+- "scatter_add": the lifted tensor scattered with `.at[ids].add(mode="drop")`; the discarded
+  segment id is out of bounds, so those updates are dropped instead of sliced off.
+- "cumsum": LSS's "QuickCumsum" (LSS src/tools.py, REFERENCE.md §2.3), the PyTorch baseline: sort
+  the lifted points of the whole batch by (image, cell), cumsum, keep the last point of each run
+  and take differences of the kept prefix sums; backward = each point gets its cell's gradient
+  (LSS's custom autograd). Float32 prefix sums over B D h w points: differences lose ~1e-6 of the
+  prefix magnitude, so it agrees with the others to ~1e-5 relative, not 1e-7.
+Out-of-window points go to one extra segment that is sliced off (dropped for "scatter_add").
+`bevodom_jax.benchmark` times them side by side (README "Benchmarks").
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ import jax.numpy as jnp
 
 from bevodom_jax import geometry
 
-SPLATS = ("matmul", "segment_sum")
+SPLATS = ("matmul", "segment_sum", "scatter_add", "cumsum")
 
 
 def depth_bins(lss_cfg) -> jax.Array:
@@ -116,6 +124,59 @@ def lift(depth_probs: jax.Array, context: jax.Array) -> jax.Array:
   return jnp.einsum("bhwd,bhwc->bdhwc", depth_probs, context)  # [B, D, h, w, C]
 
 
+@jax.custom_vjp
+def _quick_cumsum(x: jax.Array, ranks: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """LSS `QuickCumsum` on points sorted by rank: f32[N, C], i32[N] -> (run sums f32[N, C], kept).
+
+  Row i of the sums holds the sum of rank[i]'s run when i is the last point of its run
+  (kept[i]), else garbage that the caller drops.
+  """
+  sums, kept, _ = _quick_cumsum_fwd_impl(x, ranks)
+  return sums, kept
+
+
+def _quick_cumsum_fwd_impl(x, ranks):
+  num_points = x.shape[0]
+  prefix = jnp.cumsum(x, axis=0)  # [N, C]
+  kept = jnp.concatenate([ranks[1:] != ranks[:-1], jnp.ones((1,), bool)])  # last of each run
+  # Index of the previous run's last point (-1 before the first run), by a running max.
+  positions = jnp.arange(num_points)
+  last_before = jax.lax.cummax(jnp.where(kept, positions, -1), axis=0)  # [N]
+  previous_end = jnp.concatenate([jnp.full((1,), -1, last_before.dtype), last_before[:-1]])
+  before = jnp.where((previous_end >= 0)[:, None], prefix[jnp.maximum(previous_end, 0)], 0.0)
+  # `back[i]` = index of the last point of i's run: where its gradient comes from.
+  back = jnp.flip(jax.lax.cummin(jnp.flip(jnp.where(kept, positions, num_points)), axis=0))
+  return prefix - before, kept, back
+
+
+def _quick_cumsum_fwd(x, ranks):
+  sums, kept, back = _quick_cumsum_fwd_impl(x, ranks)
+  return (sums, kept), back
+
+
+def _quick_cumsum_bwd(back, grads):
+  grad_sums, _ = grads
+  return grad_sums[back], None  # LSS: gradx[back]; ranks get no gradient
+
+
+_quick_cumsum.defvjp(_quick_cumsum_fwd, _quick_cumsum_bwd)
+
+
+def _splat_cumsum(lifted: jax.Array, ids: jax.Array, num_cells: int) -> jax.Array:
+  """QuickCumsum pooling: lifted f32[B, N, C], ids i32[B, N] in [0, cells] -> f32[B, cells, C]."""
+  batch, num_points, channels = lifted.shape
+  ranks = (ids + (num_cells + 1) * jnp.arange(batch)[:, None]).reshape(-1)  # [B N] batch-major
+  order = jnp.argsort(ranks, stable=True)
+  ranks = ranks[order]
+  sums, kept = _quick_cumsum(lifted.reshape(-1, channels)[order], ranks)  # [B N, C]
+  # Kept rows are unique (image, cell) pairs; the rest get distinct out-of-bounds targets (dropped).
+  out_of_bounds = batch * (num_cells + 1) + jnp.arange(ranks.shape[0])
+  target = jnp.where(kept, ranks, out_of_bounds)
+  bev = jnp.zeros((batch * (num_cells + 1), channels), lifted.dtype)
+  bev = bev.at[target].set(sums, mode="drop", unique_indices=True)
+  return bev.reshape(batch, num_cells + 1, channels)[:, :num_cells]  # [B, cells, C]
+
+
 def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
                image_hw: tuple[int, int], stride: int, lss_cfg, halo: int = 0) -> jax.Array:
   """BEV of the crop: sum over frustum points in a cell of depth_probs[d] * context.
@@ -163,8 +224,16 @@ def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_
     weights = jax.vmap(weights_of)(probs, segments)  # [B, cells + 1, hw]
     ctx = context.reshape(batch, num_pixels, channels)  # [B, hw, C]
     bev = jnp.einsum("bnp,bpc->bnc", weights, ctx)[:, :num_cells]  # [B, cells, C]
-  else:
+  elif lss_cfg.splat == "segment_sum":
     lifted = lift(depth_probs, context).reshape(batch, -1, channels)  # [B, D h w, C]
     pool = lambda f, s: jax.ops.segment_sum(f, s, num_segments=num_cells + 1)
     bev = jax.vmap(pool)(lifted, ids.reshape(batch, -1))[:, :num_cells]  # [B, cells, C]
+  elif lss_cfg.splat == "scatter_add":
+    lifted = lift(depth_probs, context).reshape(batch, -1, channels)  # [B, D h w, C]
+    # Id `num_cells` (the discarded segment) is out of bounds: mode="drop" skips it.
+    pool = lambda f, s: jnp.zeros((num_cells, channels), f.dtype).at[s].add(f, mode="drop")
+    bev = jax.vmap(pool)(lifted, ids.reshape(batch, -1))  # [B, cells, C]
+  else:  # "cumsum"
+    lifted = lift(depth_probs, context).reshape(batch, -1, channels)  # [B, D h w, C]
+    bev = _splat_cumsum(lifted, ids.reshape(batch, -1), num_cells)  # [B, cells, C]
   return bev.reshape(batch, win_x, win_y, channels)  # [B, X_w, Y_w, C]

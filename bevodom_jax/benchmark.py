@@ -1,0 +1,1058 @@
+"""Ahead-of-time compile and timing helpers for `python -m experiments.benchmark`.
+
+Everything is timed the same way (`compile_aot`, `time_calls`):
+  1. `jax.jit(fn).lower(*args).compile()`, lowering and compiling timed on their own;
+     `cost_analysis()` (FLOPs, bytes accessed) and `memory_analysis()` (peak bytes) of the result;
+  2. warm-up calls, then timed calls, each ended with `jax.block_until_ready`, until a time budget is
+     spent (at least `min_iters`); median and p90 of the per-call wall time.
+Calls run under `jax.transfer_guard("disallow")`: every input is put on the device first.
+
+The machine's limits are measured in the same process (`measure_gemm`, `measure_bandwidth`) and
+every row is placed against them (`roofline`): the bound time is max(FLOPs / GEMM FLOP/s, bytes
+that must move / bandwidth) and the row's fraction is bound / measured. The bytes that must move
+are the inputs and outputs of the function, each touched once.
+
+Kernel variants (lift-splat `LSSConfig.splat`, correlation `impl=`) are parity-checked against the
+NumPy twins in `bevodom_jax/reference/` before they are timed; a variant that fails is reported and
+not timed. Model stages are built from the same submodules and variables as `BEVOdom`, and their
+composition is checked against the full model (`check_stage_composition`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import platform
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bevodom_jax import config as config_lib
+from bevodom_jax import correlation as correlation_lib
+from bevodom_jax import geometry, lss
+
+TCMALLOC_PATH = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
+K_KITTI = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
+KITTI_HW = (376, 1241)
+GIB = 2.0**30
+
+
+# ---------------------------------------------------------------------------------------------
+# Compile and time.
+
+
+@dataclasses.dataclass
+class CompiledFn:
+  """An AOT-compiled executable and what XLA says about it."""
+
+  executable: Any
+  lower_s: float
+  compile_s: float
+  flops: float | None
+  bytes_accessed: float | None
+  memory: dict[str, int]
+
+  def __call__(self, *args):
+    return self.executable(*args)
+
+
+def cost_numbers(compiled) -> tuple[float | None, float | None]:
+  """(FLOPs, bytes accessed) from `compiled.cost_analysis()`; None where XLA gives none."""
+  try:
+    cost = compiled.cost_analysis()
+  except Exception:  # Some backends do not implement it.
+    return None, None
+  if isinstance(cost, (list, tuple)):  # Older jax: one dict per program.
+    cost = cost[0] if cost else None
+  if not cost:
+    return None, None
+  flops = cost.get("flops")
+  bytes_accessed = cost.get("bytes accessed")
+  return (float(flops) if flops is not None and flops >= 0 else None,
+          float(bytes_accessed) if bytes_accessed is not None and bytes_accessed >= 0 else None)
+
+
+def memory_numbers(compiled) -> dict[str, int]:
+  """Sizes from `compiled.memory_analysis()`, plus `peak_bytes`.
+
+  `peak_bytes`: XLA's own peak where the backend reports one (> 0), else the upper bound
+  arguments + outputs + temporaries - aliased (donated) bytes.
+  """
+  try:
+    stats = compiled.memory_analysis()
+  except Exception:
+    return {}
+  if stats is None:
+    return {}
+  names = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
+           "temp_size_in_bytes", "generated_code_size_in_bytes")
+  out = {name: int(getattr(stats, name, 0) or 0) for name in names}
+  bound = (out["argument_size_in_bytes"] + out["output_size_in_bytes"]
+           + out["temp_size_in_bytes"] - out["alias_size_in_bytes"])
+  reported = int(getattr(stats, "peak_memory_in_bytes", 0) or 0)
+  out["peak_bytes"] = reported if reported > 0 else bound
+  out["peak_source"] = "xla" if reported > 0 else "args+outputs+temps-aliased"
+  return out
+
+
+def compile_aot(fn: Callable, *args, jitted: bool = False, **jit_kwargs) -> CompiledFn:
+  """`jax.jit(fn, **jit_kwargs).lower(*args).compile()` with lowering and compile timed.
+
+  `args` may be arrays or `jax.ShapeDtypeStruct`s (shape-only compile). `jitted=True`: `fn` is
+  already a `jax.jit` object (e.g. the train step with its shardings).
+  """
+  wrapped = fn if jitted else jax.jit(fn, **jit_kwargs)
+  start = time.perf_counter()
+  lowered = wrapped.lower(*args)
+  lowered_at = time.perf_counter()
+  compiled = lowered.compile()
+  compiled_at = time.perf_counter()
+  flops, bytes_accessed = cost_numbers(compiled)
+  return CompiledFn(compiled, lowered_at - start, compiled_at - lowered_at, flops, bytes_accessed,
+                    memory_numbers(compiled))
+
+
+def time_calls(call: Callable[[], Any], *, budget_s: float = 2.0, min_iters: int = 3,
+               max_iters: int = 50, warmup: int = 1) -> dict[str, Any]:
+  """Times `call()` (blocked on its result) after `warmup` untimed calls.
+
+  Iterates until `budget_s` of timed calls is spent, at least `min_iters` (2 when one warm-up
+  call alone took longer than the budget) and at most `max_iters` times.
+  Returns {median_s, p90_s, min_s, iterations, times_s}.
+  """
+  warm_s = 0.0
+  for _ in range(warmup):
+    start = time.perf_counter()
+    jax.block_until_ready(call())
+    warm_s = time.perf_counter() - start
+  if warmup and warm_s > budget_s:
+    min_iters = min(min_iters, 2)
+  times = []
+  spent = 0.0
+  while len(times) < max_iters and (len(times) < min_iters or spent < budget_s):
+    start = time.perf_counter()
+    jax.block_until_ready(call())
+    times.append(time.perf_counter() - start)
+    spent += times[-1]
+  times_arr = np.asarray(times)
+  return {"median_s": float(np.median(times_arr)), "p90_s": float(np.percentile(times_arr, 90)),
+          "min_s": float(times_arr.min()), "iterations": len(times),
+          "times_s": [round(t, 6) for t in times]}
+
+
+def nbytes(tree: Any) -> int:
+  """Total bytes of the arrays (or ShapeDtypeStructs) in `tree`."""
+  return int(sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+
+
+def timed_row(name: str, compiled: CompiledFn, fn: Callable, args: Sequence[Any], *,
+              budget_s: float, must_bytes: int | None = None) -> dict[str, Any]:
+  """Times an AOT-compiled `fn(*args)` and returns one result row.
+
+  `must_bytes`: the bytes the function must move at least; default inputs + outputs.
+  """
+  out_shapes = jax.eval_shape(fn, *args)
+  with jax.transfer_guard("disallow"):
+    timing = time_calls(lambda: compiled(*args), budget_s=budget_s)
+  row = {"name": name, "lower_s": compiled.lower_s, "compile_s": compiled.compile_s,
+         "flops": compiled.flops, "bytes_accessed": compiled.bytes_accessed,
+         "must_bytes": must_bytes if must_bytes is not None else nbytes(args) + nbytes(out_shapes),
+         "peak_bytes": compiled.memory.get("peak_bytes")}
+  row.update(timing)
+  return row
+
+
+def benchmark_fn(name: str, fn: Callable, args: Sequence[Any], *, budget_s: float,
+                 must_bytes: int | None = None, **jit_kwargs) -> dict[str, Any]:
+  """AOT-compiles `fn(*args)` (`jit_kwargs` to `jax.jit`), times it, returns one result row."""
+  compiled = compile_aot(fn, *args, **jit_kwargs)
+  return timed_row(name, compiled, fn, args, budget_s=budget_s, must_bytes=must_bytes)
+
+
+def fwd_bwd(fn: Callable, argnums: Sequence[int]) -> Callable:
+  """`(*args, cotangent) -> (fn(*args), grads w.r.t. args[argnums])`: one training-style pass."""
+
+  def run(*args_and_cotangent):
+    *args, cotangent = args_and_cotangent
+
+    def of_diff(*diff):
+      full = list(args)
+      for index, value in zip(argnums, diff):
+        full[index] = value
+      return fn(*full)
+
+    out, vjp = jax.vjp(of_diff, *[args[i] for i in argnums])
+    return out, vjp(cotangent)
+
+  return run
+
+
+# ---------------------------------------------------------------------------------------------
+# Limits of the machine.
+
+
+def measure_gemm(sizes: Sequence[int], *, budget_s: float = 1.5, device=None) -> dict[str, Any]:
+  """fp32 GEMM FLOP/s, `[n, n] @ [n, n]` at each size; the best median is the bound.
+
+  Default precision (on GPUs that may be TF32, as the model's matmuls).
+  """
+  device = device or jax.devices()[0]
+  per_size = []
+  for n in sizes:
+    keys = jax.random.split(jax.random.key(n))
+    a = jax.device_put(jax.random.normal(keys[0], (n, n), jnp.float32), device)
+    b = jax.device_put(jax.random.normal(keys[1], (n, n), jnp.float32), device)
+    compiled = compile_aot(jnp.matmul, a, b)
+    with jax.transfer_guard("disallow"):
+      timing = time_calls(lambda: compiled(a, b), budget_s=budget_s)
+    per_size.append({"n": n, "flop_per_s": 2.0 * n**3 / timing["median_s"],
+                     "median_s": timing["median_s"], "iterations": timing["iterations"]})
+  best = max(per_size, key=lambda r: r["flop_per_s"])
+  return {"flop_per_s": best["flop_per_s"], "n": best["n"], "per_size": per_size}
+
+
+def measure_bandwidth(num_bytes: int, *, budget_s: float = 1.5, device=None) -> dict[str, Any]:
+  """Memory bandwidth: a copy of `num_bytes` into a donated buffer (read + write counted).
+
+  `dynamic_update_slice` of the whole source into the donated destination: XLA writes in place
+  (checked: the output keeps the destination's buffer), so no allocation or page faults are timed.
+  """
+  device = device or jax.devices()[0]
+  count = num_bytes // 4
+  source = jax.device_put(jnp.arange(count, dtype=jnp.float32), device)
+  destination = jax.device_put(jnp.zeros((count,), jnp.float32), device)
+  copy = lambda dst, src: jax.lax.dynamic_update_slice(dst, src, (0,))
+  compiled = compile_aot(copy, destination, source, donate_argnums=0)
+  state = {"dst": compiled(destination, source)}
+  first_pointer = _buffer_pointer(state["dst"])
+
+  def call():
+    state["dst"] = compiled(state["dst"], source)
+    return state["dst"]
+
+  with jax.transfer_guard("disallow"):
+    timing = time_calls(call, budget_s=budget_s)
+  in_place = first_pointer is not None and first_pointer == _buffer_pointer(state["dst"])
+  ok = bool(np.asarray(jax.device_get(state["dst"][-1:]))[0] == count - 1)
+  return {"bytes_per_s": 2.0 * count * 4 / timing["median_s"], "bytes": count * 4,
+          "median_s": timing["median_s"], "iterations": timing["iterations"],
+          "in_place": in_place, "copy_correct": ok}
+
+
+def _buffer_pointer(x) -> int | None:
+  try:
+    return x.unsafe_buffer_pointer()
+  except Exception:
+    return None
+
+
+def roofline(row: dict[str, Any], limits: dict[str, Any]) -> dict[str, Any]:
+  """Adds `bound` ("compute"/"memory"), `bound_s` and `fraction_of_bound` to a timed row.
+
+  Compute-bound (FLOPs / GEMM FLOP/s larger): fraction = achieved FLOP/s over GEMM FLOP/s.
+  Memory-bound: fraction = (bytes that must move / bandwidth) over the measured time.
+  """
+  peak, bandwidth = limits["gemm"]["flop_per_s"], limits["bandwidth"]["bytes_per_s"]
+  compute_s = (row.get("flops") or 0.0) / peak
+  memory_s = (row.get("must_bytes") or 0.0) / bandwidth
+  bound_s = max(compute_s, memory_s)
+  row = dict(row)
+  row["bound"] = "compute" if compute_s >= memory_s else "memory"
+  row["bound_s"] = bound_s
+  row["fraction_of_bound"] = bound_s / row["median_s"] if row.get("median_s") else None
+  if row.get("flops"):
+    row["flop_per_s"] = row["flops"] / row["median_s"]
+    row["fraction_of_gemm"] = row["flop_per_s"] / peak
+  return row
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs.
+
+
+def cameras(batch: int, image_hw: tuple[int, int], *, seed: int = 0) -> tuple[np.ndarray, ...]:
+  """KITTI-like K f32[B, 3, 3] (resized to `image_hw`, principal points jittered per image, so
+  the geometry differs per image) and the KITTI cam_to_ego f32[B, 4, 4]."""
+  rng = np.random.default_rng(seed)
+  K = np.repeat(geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)[None], batch, 0)
+  K[:, 0, 2] += 0.37 + rng.uniform(-2.0, 2.0, batch)  # off the 0.8 m borders (DESIGN.md, BEV)
+  K[:, 1, 2] += rng.uniform(-2.0, 2.0, batch)
+  cam_to_ego = np.repeat(np.asarray(geometry.CAM_TO_EGO, np.float32)[None], batch, 0)
+  return K.astype(np.float32), cam_to_ego
+
+
+def lift_splat_inputs(lss_cfg, image_hw, stride, num_images, channels, *, seed=0):
+  """(depth_probs f32[B, h, w, D] softmax of random logits, context f32[B, h, w, C], K, cam_to_ego)."""
+  h, w = geometry.feature_hw(image_hw, stride)
+  rng = np.random.default_rng(seed)
+  logits = rng.standard_normal((num_images, h, w, lss_cfg.num_depth_bins)).astype(np.float32)
+  probs = np.exp(logits - logits.max(-1, keepdims=True))
+  probs = (probs / probs.sum(-1, keepdims=True)).astype(np.float32)
+  context = rng.standard_normal((num_images, h, w, channels)).astype(np.float32)
+  return (probs, context) + cameras(num_images, image_hw, seed=seed + 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Lift-splat variants.
+
+
+def _lift_splat_fn(lss_cfg, image_hw, stride, halo):
+  return functools.partial(lss.lift_splat, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg,
+                           halo=halo)
+
+
+def lift_splat_parity(lss_cfg, image_hw, stride, halo, *, channels=4, rows=(8, 16),
+                      atol=1e-4, rtol=1e-5) -> dict[str, dict[str, Any]]:
+  """Every `lss.SPLATS` variant under jit against the NumPy twin, on a band of feature rows.
+
+  The twin loops over points in Python, so it sees the rows [rows[0], rows[1]) of the real
+  geometry (K's cy shifted by stride * rows[0]: the same rays) for 2 images.
+  Returns {splat: {"ok", "max_abs_err", "closest_m"}}.
+  """
+  from bevodom_jax.reference import lss as ref_lss
+
+  h, w = geometry.feature_hw(image_hw, stride)
+  first, last = min(rows[0], h // 2), min(rows[1], h)
+  band_hw = ((last - first) * stride, image_hw[1])
+  probs, context, K, cam_to_ego = lift_splat_inputs(lss_cfg, image_hw, stride, 2, channels, seed=7)
+  probs, context = probs[:, first:last], context[:, first:last]
+  K = K.copy()
+  K[:, 1, 2] -= stride * first
+  want, closest = ref_lss.lift_splat(probs, context, K, cam_to_ego, band_hw, stride, lss_cfg, halo)
+  occupied = int(np.count_nonzero(np.abs(want).sum(-1)))
+  results = {}
+  for splat in lss.SPLATS:
+    fn = jax.jit(_lift_splat_fn(dataclasses.replace(lss_cfg, splat=splat), band_hw, stride, halo))
+    got = np.asarray(fn(probs, context, K, cam_to_ego), np.float64)
+    err = float(np.max(np.abs(got - want)))
+    # closest: no point within float32 rounding of a cell border (ties are unspecified).
+    ok = bool(np.allclose(got, want, rtol=rtol, atol=atol)) and closest > 1e-5 and occupied > 0
+    results[splat] = {"ok": ok, "max_abs_err": err, "closest_m": float(closest),
+                      "occupied_cells": occupied, "rows": [first, last]}
+  return results
+
+
+def bench_lift_splat(lss_cfg, image_hw, stride, *, num_images, channels, halo, budget_s,
+                     parity: dict[str, dict] | None = None, cross_atol=2e-4) -> list[dict]:
+  """Forward and forward + backward of every splat variant at one shape.
+
+  Before timing, every variant's forward and gradients at this shape are compared with
+  "segment_sum" (the plain formulation; itself checked against the twin in `parity`).
+  """
+  probs, context, K, cam_to_ego = (jnp.asarray(x) for x in lift_splat_inputs(
+      lss_cfg, image_hw, stride, num_images, channels))
+  _, _, win_x, win_y = lss._window(lss_cfg, halo)
+  cotangent = jnp.asarray(np.random.default_rng(3).standard_normal(
+      (num_images, win_x, win_y, channels)).astype(np.float32))
+  h, w = geometry.feature_hw(image_hw, stride)
+  lifted_bytes = num_images * lss_cfg.num_depth_bins * h * w * channels * 4
+  fns = {s: _lift_splat_fn(dataclasses.replace(lss_cfg, splat=s), image_hw, stride, halo)
+         for s in lss.SPLATS}
+  args = (probs, context, K, cam_to_ego)
+  base = None
+  rows = []
+  for splat in ("segment_sum",) + tuple(s for s in lss.SPLATS if s != "segment_sum"):
+    fn = fns[splat]
+    both = fwd_bwd(fn, (0, 1))
+    compiled = {"fwd": compile_aot(fn, *args), "fwd+bwd": compile_aot(both, *args, cotangent)}
+    outputs = jax.tree.map(lambda x: np.asarray(x, np.float64),
+                           compiled["fwd+bwd"](*args, cotangent))
+    if base is None:
+      base = outputs
+    errors = [float(np.max(np.abs(a - b)) / max(1.0, float(np.max(np.abs(b)))))
+              for a, b in zip(jax.tree.leaves(outputs), jax.tree.leaves(base))]
+    twin_ok = parity is None or parity.get(splat, {}).get("ok", False)
+    ok = twin_ok and max(errors) <= cross_atol
+    common = {"kernel": "lift_splat", "variant": splat, "parity_ok": ok,
+              "parity_twin": None if parity is None else parity.get(splat),
+              "cross_check_rel_err": max(errors), "lifted_bytes": lifted_bytes,
+              "shape": f"B={num_images} C={channels} D={lss_cfg.num_depth_bins} {h}x{w} -> "
+                       f"{win_x}x{win_y} (grid {lss_cfg.grid_shape[0]}x{lss_cfg.grid_shape[1]},"
+                       f" crop + halo {halo})"}
+    for mode, f, a in (("fwd", fn, args), ("fwd+bwd", both, args + (cotangent,))):
+      name = f"lift_splat[{splat}] {mode}"
+      if not ok:
+        rows.append(dict(common, name=name, mode=mode, skipped=True))
+        continue
+      row = timed_row(name, compiled[mode], f, a, budget_s=budget_s)
+      rows.append(dict(common, **row, mode=mode))
+  return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# Correlation variants.
+
+
+def correlation_parity(max_shift: int, *, seed: int = 0) -> dict[str, dict[str, Any]]:
+  """Every `correlation.IMPLS` form under jit against the twins, at the model's real shapes, with
+  the model's `/ C` and a channels-first round trip (the jax 0.10.2 roll miscompile case):
+  local 2 x 128 x 128 x 8 (the full grid) and halo 2 x (32 + 2r) x (64 + 2r) x 80 (the crop)."""
+  from bevodom_jax.reference import correlation as ref_corr
+
+  rng = np.random.default_rng(seed)
+  r = max_shift
+  cases = {"local_2x128x128x8": ("local_correlation", ref_corr.local_correlation, (2, 128, 128, 8)),
+           f"halo_2x{32 + 2 * r}x{64 + 2 * r}x80": ("halo_correlation", ref_corr.halo_correlation,
+                                                  (2, 32 + 2 * r, 64 + 2 * r, 80))}
+  results = {impl: {"ok": True, "max_abs_err": 0.0} for impl in correlation_lib.IMPLS}
+  for fn_name, twin, shape in cases.values():
+    f1 = rng.standard_normal(shape).astype(np.float32)
+    f2 = rng.standard_normal(shape).astype(np.float32)
+    want = twin(f1, f2, r) / shape[-1]
+    for impl in correlation_lib.IMPLS:
+
+      def composed(a, b, impl=impl, fn_name=fn_name):
+        corr = getattr(correlation_lib, fn_name)(a, b, r, impl=impl) / a.shape[-1]
+        return jnp.moveaxis(jnp.moveaxis(corr, -1, 1), 1, -1)
+
+      got = np.asarray(jax.jit(composed)(f1, f2), np.float64)
+      err = float(np.max(np.abs(got - want)))
+      results[impl]["max_abs_err"] = max(results[impl]["max_abs_err"], err)
+      results[impl]["ok"] &= bool(np.allclose(got, want, rtol=1e-5, atol=1e-5))
+  return results
+
+
+def bench_correlation(*, pairs: int, channels: int, max_shift: int, crop_shape, grid_shape,
+                      budget_s: float, parity: dict[str, dict] | None = None) -> list[dict]:
+  """Forward and forward + backward of every correlation form on the full grid (zero padding,
+  `local_correlation`) and on the crop with its r-cell halo (`halo_correlation`)."""
+  r = max_shift
+  rng = np.random.default_rng(11)
+  cases = (("full", "local_correlation", (pairs, *grid_shape, channels)),
+           ("crop+halo", "halo_correlation",
+            (pairs, crop_shape[0] + 2 * r, crop_shape[1] + 2 * r, channels)))
+  rows = []
+  for where, fn_name, shape in cases:
+    f1 = jnp.asarray(rng.standard_normal(shape).astype(np.float32))
+    f2 = jnp.asarray(rng.standard_normal(shape).astype(np.float32))
+    trim = 0 if where == "full" else 2 * r  # the halo form returns the centre
+    out_shape = (pairs, shape[1] - trim, shape[2] - trim, (2 * r + 1) ** 2)
+    cotangent = jnp.asarray(rng.standard_normal(out_shape).astype(np.float32))
+    for impl in correlation_lib.IMPLS:
+      fn = functools.partial(getattr(correlation_lib, fn_name), max_shift=r, impl=impl)
+      both = fwd_bwd(fn, (0, 1))
+      ok = parity is None or parity.get(impl, {}).get("ok", False)
+      common = {"kernel": "correlation", "variant": impl, "where": where, "parity_ok": ok,
+                "parity_twin": None if parity is None else parity.get(impl),
+                "shape": "x".join(map(str, shape)) + f" r={r}"}
+      for mode, f, a in (("fwd", fn, (f1, f2)), ("fwd+bwd", both, (f1, f2, cotangent))):
+        name = f"correlation[{impl}] {where} {mode}"
+        if not ok:
+          rows.append(dict(common, name=name, mode=mode, skipped=True))
+          continue
+        rows.append(dict(common, **benchmark_fn(name, f, a, budget_s=budget_s), mode=mode))
+  return rows
+
+
+def fastest_variant(rows: list[dict], kernel: str, mode: str = "fwd+bwd",
+                    where: str | None = None) -> str | None:
+  """The variant with the smallest median among the parity-passing timed rows."""
+  timed = [r for r in rows if r.get("kernel") == kernel and r.get("mode") == mode
+           and not r.get("skipped") and (where is None or r.get("where") == where)]
+  return min(timed, key=lambda r: r["median_s"])["variant"] if timed else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Model stages.
+
+
+def _variables_of(variables, name):
+  out = {"params": variables["params"][name]}
+  if name in variables.get("batch_stats", {}):
+    out["batch_stats"] = variables["batch_stats"][name]
+  return out
+
+
+def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *,
+                 corr_impl: str | None = None) -> dict[str, Callable]:
+  """The inference stages of `BEVOdom`, built from the same submodules (same names, arguments).
+
+  Returns {name: fn(variables_or_none, *inputs)}:
+    backbone_fpn(v, frames f32[2B, H, W, 3]) -> features f32[2B, h, w, 4F]
+    depth_heads(v, features, K2, cam_to_ego2) -> (depth_probs f32[2B, h, w, D], context)
+    lift_splat(None, depth_probs, context, K2, cam_to_ego2) -> bev f32[2B, X', Y', C]
+    correlation(None, bev) -> corr f32[B, X, Y, K] (after the optional / C)
+    decoder(v, corr) -> pose
+  `v` is the full model's variables (each stage takes its own subtree).
+  """
+  from bevodom_jax.models import (DepthNet, PoseDecoder, ResNet, SecondFPN, compute_dtype)
+
+  enc, dec = model_cfg.encoder, model_cfg.decoder
+  dtype = compute_dtype(model_cfg.dtype)
+  backbone = ResNet(enc.backbone, enc.base_width, dtype=dtype)
+  neck = SecondFPN(image_hw, enc.fpn_channels, enc.output_stride, dtype=dtype)
+  depth_net = DepthNet(image_hw, model_cfg.lss.num_depth_bins, model_cfg.lss.context_channels,
+                       enc.depth_net_channels, enc.num_depth_blocks, enc.use_aspp,
+                       enc.aspp_dropout, enc.dcn, enc.dcn_groups, enc.use_camera_se, dtype=dtype)
+  decoder = PoseDecoder(dec.conv_channels, dec.conv_strides, dec.use_batchnorm,
+                        dec.input_batchnorm, dec.mlp_width, dec.head_width, dec.max_dist_m,
+                        dtype=dtype)
+  max_shift = model_cfg.correlation.max_shift
+  halo = max_shift if model_cfg.correlation.halo else 0
+
+  def backbone_fpn(variables, frames):
+    levels = backbone.apply(_variables_of(variables, "backbone"), frames.astype(dtype),
+                            train=False)
+    return neck.apply(_variables_of(variables, "neck"), levels, train=False)
+
+  def depth_heads(variables, features, K2, cam_to_ego2):
+    logits, context = depth_net.apply(_variables_of(variables, "depth_net"), features, K2,
+                                      cam_to_ego2, train=False)
+    return jax.nn.softmax(logits.astype(jnp.float32), axis=-1), context.astype(jnp.float32)
+
+  def lift_splat(_, depth_probs, context, K2, cam_to_ego2):
+    return lss.lift_splat(depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,
+                          stride=enc.output_stride, lss_cfg=model_cfg.lss, halo=halo)
+
+  def correlation(_, bev):
+    bev = bev.reshape(bev.shape[0] // 2, 2, *bev.shape[1:])  # [B, 2, X', Y', C]
+    kwargs = {} if corr_impl is None else {"impl": corr_impl}
+    if model_cfg.correlation.halo:
+      corr = correlation_lib.halo_correlation(bev[:, 0], bev[:, 1], max_shift, **kwargs)
+    else:
+      corr = correlation_lib.local_correlation(bev[:, 0], bev[:, 1], max_shift, **kwargs)
+    return corr / bev.shape[-1] if model_cfg.correlation.normalize else corr
+
+  def decode(variables, corr):
+    return decoder.apply(_variables_of(variables, "decoder"), corr, train=False)
+
+  return {"backbone_fpn": backbone_fpn, "depth_heads": depth_heads, "lift_splat": lift_splat,
+          "correlation": correlation, "decoder": decode}
+
+
+def model_inputs(data_cfg: config_lib.DataConfig, pairs: int, *, seed: int = 0):
+  """Random normalised images f32[B, 2, H, W, 3], K f32[B, 3, 3], cam_to_ego f32[B, 4, 4]."""
+  height, width = data_cfg.image_hw
+  rng = np.random.default_rng(seed)
+  images = rng.standard_normal((pairs, 2, height, width, 3)).astype(np.float32)
+  K, cam_to_ego = cameras(pairs, (height, width), seed=seed + 1)
+  return images, K, cam_to_ego
+
+
+def run_stages(stages, variables, images, K, cam_to_ego):
+  """Runs the stage chain (each stage jitted on its own); returns {stage: (inputs, output)}."""
+  batch = images.shape[0]
+  frames = images.reshape(batch * 2, *images.shape[2:])  # [2B, H, W, 3], row 2b + t
+  K2, cam_to_ego2 = jnp.repeat(K, 2, axis=0), jnp.repeat(cam_to_ego, 2, axis=0)
+  chain = {}
+  inputs = (variables, frames)
+  features = jax.jit(stages["backbone_fpn"])(*inputs)
+  chain["backbone_fpn"] = (inputs, features)
+  inputs = (variables, features, K2, cam_to_ego2)
+  probs, context = jax.jit(stages["depth_heads"])(*inputs)
+  chain["depth_heads"] = (inputs, (probs, context))
+  inputs = (None, probs, context, K2, cam_to_ego2)
+  bev = jax.jit(stages["lift_splat"])(*inputs)
+  chain["lift_splat"] = (inputs, bev)
+  inputs = (None, bev)
+  corr = jax.jit(stages["correlation"])(*inputs)
+  chain["correlation"] = (inputs, corr)
+  inputs = (variables, corr)
+  chain["decoder"] = (inputs, jax.jit(stages["decoder"])(*inputs))
+  return chain
+
+
+def check_stage_composition(model, model_cfg, variables, images, K, cam_to_ego, *,
+                            atol=1e-4, rtol=1e-4) -> dict[str, Any]:
+  """Full model (`train=False`) against the stage chain, once per correlation form.
+
+  Checks BEV, correlation and pose. Returns {impl: {"ok", "max_abs_err"}} and the chain of the
+  default form under "chain".
+  """
+  pose, aux = jax.jit(lambda v, i, k, t: model.apply(v, i, k, t, train=False))(
+      variables, images, K, cam_to_ego)
+  want = {"bev": np.asarray(aux["bev"], np.float64).reshape(-1, *aux["bev"].shape[2:]),
+          "corr": np.asarray(aux["corr"], np.float64),
+          "xy": np.asarray(pose["xy"], np.float64), "cossin": np.asarray(pose["cossin"], np.float64)}
+  report: dict[str, Any] = {}
+  for impl in (None,) + tuple(correlation_lib.IMPLS):
+    chain = run_stages(model_stages(model_cfg, tuple(images.shape[2:4]), corr_impl=impl),
+                       variables, images, K, cam_to_ego)
+    got = {"bev": chain["lift_splat"][1], "corr": chain["correlation"][1],
+           "xy": chain["decoder"][1]["xy"], "cossin": chain["decoder"][1]["cossin"]}
+    errs = {k: float(np.max(np.abs(np.asarray(got[k], np.float64) - want[k]))) for k in want}
+    scale = {k: max(1.0, float(np.max(np.abs(want[k])))) for k in want}
+    ok = all(errs[k] <= atol + rtol * scale[k] for k in want)
+    report["default" if impl is None else impl] = {"ok": ok, "max_abs_err": errs}
+    if impl is None:
+      report["chain"] = chain
+  return report
+
+
+def bench_stages(chain: dict, stages: dict, *, budget_s: float) -> list[dict]:
+  """Times each stage on the inputs the chain fed it."""
+  rows = []
+  for name in ("backbone_fpn", "depth_heads", "lift_splat", "correlation", "decoder"):
+    inputs, _ = chain[name]
+    fn = stages[name]
+    if inputs[0] is None:  # no variables: keep `None` out of the compiled signature
+      inner = lambda *a, fn=fn: fn(None, *a)
+      rows.append(dict(benchmark_fn(f"stage {name}", inner, inputs[1:], budget_s=budget_s),
+                       kernel="stage", variant=name))
+    else:
+      rows.append(dict(benchmark_fn(f"stage {name}", fn, inputs, budget_s=budget_s),
+                       kernel="stage", variant=name))
+  return rows
+
+
+def bench_inference(model, variables, data_cfg, pairs: int, *, budget_s: float) -> dict:
+  """`model.apply(train=False)` on `pairs` pairs; frames/s = pairs/s (online VO: each new frame
+  makes one new pair with its predecessor; both BEVs are recomputed, nothing is cached)."""
+  images, K, cam_to_ego = (jnp.asarray(x) for x in model_inputs(data_cfg, pairs))
+  forward = lambda v, i, k, t: model.apply(v, i, k, t, train=False)[0]
+  row = benchmark_fn(f"inference B={pairs}", forward, (variables, images, K, cam_to_ego),
+                     budget_s=budget_s)
+  row.update(kernel="inference", pairs=pairs, frames_per_s=pairs / row["median_s"])
+  return row
+
+
+# ---------------------------------------------------------------------------------------------
+# Train step.
+
+
+def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 0) -> dict:
+  """A random training batch (the train keys), sharded on `mesh`'s data axis."""
+  from bevodom_jax import sharding as sharding_lib
+
+  images, K, cam_to_ego = model_inputs(cfg.data, global_batch, seed=seed)
+  rng = np.random.default_rng(seed + 2)
+  rel = np.stack([rng.uniform(0.0, 2.0, global_batch), rng.uniform(-0.3, 0.3, global_batch),
+                  rng.uniform(-0.2, 0.2, global_batch)], -1).astype(np.float32)
+  host = {"images": images, "K": K, "cam_to_ego": cam_to_ego, "rel_3dof": rel}
+  return sharding_lib.host_to_global(host, mesh, global_batch)
+
+
+def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float,
+                     form: str | None = None) -> dict:
+  """One optimiser update per call (state donated and fed back); pairs/s = batch / median."""
+  from bevodom_jax import sharding as sharding_lib
+  from bevodom_jax import train as train_lib
+
+  sharding_lib.check_global_batch(global_batch, mesh)
+  init_rng, dropout_rng = train_lib.init_rngs(cfg.train.seed)
+  state = train_lib.create_train_state(cfg, mesh, init_rng)
+  batch = train_batch(cfg, global_batch, mesh)
+  rng = jax.device_put(dropout_rng, sharding_lib.replicated(mesh))
+  step = train_lib.make_train_step(cfg, mesh, form)
+  compiled = compile_aot(step, state, batch, rng, jitted=True)
+  holder = {"state": state}
+
+  def call():
+    holder["state"], metrics = compiled(holder["state"], batch, rng)
+    return holder["state"], metrics
+
+  with jax.transfer_guard("disallow"):
+    timing = time_calls(call, budget_s=budget_s)
+  _, metrics = call()
+  finite = bool(jax.device_get(metrics["finite"]))
+  row = {"name": f"train_step B={global_batch} devices={mesh.size}", "kernel": "train_step",
+         "batch": global_batch, "devices": mesh.size, "form": form or cfg.train.step_form,
+         "lower_s": compiled.lower_s, "compile_s": compiled.compile_s, "flops": compiled.flops,
+         "bytes_accessed": compiled.bytes_accessed,
+         "must_bytes": 2 * nbytes(state) + nbytes(batch),
+         "peak_bytes": compiled.memory.get("peak_bytes"), "memory": compiled.memory,
+         "finite": finite}
+  row.update(timing)
+  row["pairs_per_s"] = global_batch / row["median_s"]
+  return row
+
+
+def train_step_memory(cfg: config_lib.Config, global_batch: int) -> dict:
+  """Shape-only AOT compile of the train step on a 1-device mesh; `memory_analysis()` sizes.
+
+  No arrays are allocated (abstract state and batch), so the paper model at batch 16 can be
+  compiled on a CPU host. XLA CPU and GPU schedule buffers differently: this is an estimate.
+  """
+  from bevodom_jax import sharding as sharding_lib
+  from bevodom_jax import train as train_lib
+
+  mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
+  state = train_lib.abstract_train_state(cfg, mesh)
+  dat, rep = sharding_lib.data_sharded(mesh), sharding_lib.replicated(mesh)
+  height, width = cfg.data.image_hw
+  shape = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32, sharding=dat)
+  batch = {"images": shape(global_batch, 2, height, width, 3), "K": shape(global_batch, 3, 3),
+           "cam_to_ego": shape(global_batch, 4, 4), "rel_3dof": shape(global_batch, 3)}
+  rng = jax.ShapeDtypeStruct((), jax.random.key(0).dtype, sharding=rep)
+  compiled = compile_aot(train_lib.make_train_step(cfg, mesh), state, batch, rng, jitted=True)
+  return {"config": cfg.name, "batch": global_batch, "lower_s": compiled.lower_s,
+          "compile_s": compiled.compile_s, "flops": compiled.flops,
+          "state_bytes": nbytes(state), "backend": jax.default_backend(), **compiled.memory}
+
+
+# ---------------------------------------------------------------------------------------------
+# Machine description and report.
+
+
+def machine_info() -> dict[str, Any]:
+  """CPU model, cores, memory, device kind, allocator (LD_PRELOAD), versions, XLA_FLAGS."""
+  cpu = platform.processor() or platform.machine()
+  try:
+    with open("/proc/cpuinfo") as f:
+      names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+    cpu = names[0] if names else cpu
+  except OSError:
+    pass
+  memory_gib = None
+  try:
+    memory_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / GIB
+  except (ValueError, OSError, AttributeError):
+    pass
+  preload = os.environ.get("LD_PRELOAD", "")
+  allocator = ("tcmalloc" if "tcmalloc" in preload else
+               "jemalloc" if "jemalloc" in preload else "default (glibc malloc)")
+  device = jax.devices()[0]
+  return {"cpu": cpu, "cpu_count": os.cpu_count(), "memory_gib": memory_gib,
+          "backend": jax.default_backend(), "device_kind": device.device_kind,
+          "device_count": jax.device_count(), "allocator": allocator, "ld_preload": preload,
+          "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+          "python": platform.python_version(), "date": time.strftime("%Y-%m-%d %H:%M %Z")}
+
+
+def _fmt_s(seconds):
+  if seconds is None:
+    return "-"
+  return f"{seconds * 1e3:.1f} ms" if seconds < 10 else f"{seconds:.1f} s"
+
+
+def _fmt_num(value, unit=""):
+  if value is None:
+    return "-"
+  for scale, prefix in ((1e12, "T"), (1e9, "G"), (1e6, "M"), (1e3, "k")):
+    if abs(value) >= scale:
+      return f"{value / scale:.2f} {prefix}{unit}"
+  return f"{value:.2f} {unit}".strip()
+
+
+def format_table(rows: list[dict]) -> str:
+  """A fixed-width terminal table of timed rows."""
+  header = ("name", "compile", "median", "p90", "iters", "FLOP/s", "bound", "of bound", "peak mem")
+  lines = [header]
+  for r in rows:
+    if r.get("skipped"):
+      lines.append((r["name"], "-", "PARITY FAILED: not timed", "", "", "", "", "", ""))
+      continue
+    fraction = r.get("fraction_of_bound")
+    lines.append((r["name"], _fmt_s(r.get("compile_s")), _fmt_s(r.get("median_s")),
+                  _fmt_s(r.get("p90_s")), str(r.get("iterations", "")),
+                  _fmt_num(r.get("flop_per_s"), "FLOP/s"), r.get("bound", ""),
+                  "-" if fraction is None else f"{100 * fraction:.1f} %",
+                  _fmt_num(r.get("peak_bytes"), "B")))
+  widths = [max(len(str(line[i])) for line in lines) for i in range(len(header))]
+  out = []
+  for index, line in enumerate(lines):
+    out.append("  ".join(str(v).ljust(w) for v, w in zip(line, widths)).rstrip())
+    if index == 0:
+      out.append("  ".join("-" * w for w in widths))
+  return "\n".join(out)
+
+
+def markdown_table(header: Sequence[str], lines: Sequence[Sequence[Any]]) -> str:
+  out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+  out += ["| " + " | ".join(str(v) for v in line) + " |" for line in lines]
+  return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole run.
+
+SECTIONS = ("limits", "kernels", "stages", "inference", "train", "scaling", "memory",
+            "allocators")
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+  """What `run_benchmark` measures (the CLI's flags)."""
+
+  config: str = "cpu"  # preset of the model stages, inference and train step
+  # Global train batches (pairs), each on 1 device; () -> (batch_size / 2, batch_size) of the
+  # preset with "scaling", (batch_size,) without.
+  batches: tuple[int, ...] = ()
+  devices: int = 1  # device scaling: the largest batch on 1, 2, 4, .. devices
+  sections: tuple[str, ...] = SECTIONS
+  budget_s: float = 2.0  # timed seconds per row (at least 3 calls, 2 when one call is slower)
+  kernel_config: str = "paper"  # preset whose shapes the kernel variants run at
+  kernel_images: int = 8  # lift-splat images (correlation: half as many pairs)
+  gemm_sizes: tuple[int, ...] = ()  # () -> (1024, 2048) on CPU, (4096, 8192) elsewhere
+  bandwidth_bytes: int = 0  # 0 -> 256 MiB on CPU, 1 GiB elsewhere
+  memory_config: str = "paper"
+  memory_batch: int = 16
+  inference_batches: tuple[int, ...] = ()  # () -> (1, largest train batch)
+  allocator_batch: int = 0  # 0 -> the largest train batch
+
+
+def _config(name: str) -> config_lib.Config:
+  from experiments.configs import kitti as kitti_presets
+
+  return kitti_presets.get_config(name)
+
+
+def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
+                  allocator_runner: Callable[..., dict] | None = None) -> dict[str, Any]:
+  """Runs the sections of `opts` and returns a JSON-ready dict (see README "Benchmarks").
+
+  `allocator_runner(config, batch, budget_s, preload) -> train row`: runs the train step in a
+  subprocess with `LD_PRELOAD=preload` (the CLI passes one; without it the section is skipped).
+  """
+  unknown = set(opts.sections) - set(SECTIONS)
+  if unknown:
+    raise ValueError(f"benchmark sections: unknown {sorted(unknown)}; known: {SECTIONS}")
+  cpu = jax.default_backend() == "cpu"
+  cfg = _config(opts.config)
+  default_batch = cfg.train.batch_size
+  batches = tuple(opts.batches) or (
+      (default_batch // 2, default_batch) if "scaling" in opts.sections and default_batch > 1
+      else (default_batch,))
+  results: dict[str, Any] = {"machine": machine_info(), "options": dataclasses.asdict(opts),
+                             "config": opts.config}
+  log(f"machine: {results['machine']['cpu']} x{results['machine']['cpu_count']}, "
+      f"{results['machine']['device_kind']} ({results['machine']['backend']}), allocator "
+      f"{results['machine']['allocator']}")
+
+  limits = None
+  if "limits" in opts.sections or any(s in opts.sections for s in ("kernels", "stages", "train")):
+    sizes = tuple(opts.gemm_sizes) or ((1024, 2048) if cpu else (4096, 8192))
+    limits = {"gemm": measure_gemm(sizes, budget_s=opts.budget_s),
+              "bandwidth": measure_bandwidth(
+                  opts.bandwidth_bytes or (256 * 2**20 if cpu else GIB), budget_s=opts.budget_s)}
+    results["limits"] = limits
+    log(f"limits: fp32 GEMM {_fmt_num(limits['gemm']['flop_per_s'], 'FLOP/s')} (n = "
+        f"{limits['gemm']['n']}), bandwidth {_fmt_num(limits['bandwidth']['bytes_per_s'], 'B/s')}"
+        f" (copy into a donated buffer, in place: {limits['bandwidth']['in_place']})")
+  place = (lambda row: roofline(row, limits)) if limits else (lambda row: row)
+
+  if "kernels" in opts.sections:
+    kcfg = _config(opts.kernel_config)
+    lss_cfg, image_hw = kcfg.model.lss, kcfg.data.image_hw
+    stride, r = kcfg.model.encoder.output_stride, kcfg.model.correlation.max_shift
+    halo = r if kcfg.model.correlation.halo else 0
+    log("parity: lift-splat variants vs the NumPy twin ...")
+    ls_parity = lift_splat_parity(lss_cfg, image_hw, stride, halo)
+    log("parity: correlation forms vs the NumPy twins (real shapes, / C, moveaxis) ...")
+    corr_parity = correlation_parity(r)
+    results["parity"] = {"lift_splat": ls_parity, "correlation": corr_parity}
+    for kind, table in results["parity"].items():
+      for variant, res in table.items():
+        log(f"  {kind}[{variant}]: {'ok' if res['ok'] else 'FAILED'} (max abs err "
+            f"{res['max_abs_err']:.2e})")
+    rows = bench_lift_splat(lss_cfg, image_hw, stride, num_images=opts.kernel_images,
+                            channels=lss_cfg.context_channels, halo=halo, budget_s=opts.budget_s,
+                            parity=ls_parity)
+    rows += bench_correlation(pairs=max(1, opts.kernel_images // 2),
+                              channels=lss_cfg.context_channels, max_shift=r,
+                              crop_shape=lss_cfg.crop_shape, grid_shape=lss_cfg.grid_shape,
+                              budget_s=opts.budget_s, parity=corr_parity)
+    rows = [row if row.get("skipped") else place(row) for row in rows]
+    results["kernels"] = rows
+    where = "crop+halo" if halo else "full"
+    results["defaults"] = {
+        "lift_splat": {"configured": lss_cfg.splat,
+                       "fastest": fastest_variant(rows, "lift_splat")},
+        "correlation": {"configured": correlation_lib.default_impl(), "backend":
+                        jax.default_backend(), "fastest_crop": fastest_variant(
+                            rows, "correlation", where="crop+halo"),
+                        "fastest_full": fastest_variant(rows, "correlation", where="full"),
+                        "model_uses": where}}
+    log(format_table(rows))
+
+  model = variables = None
+  if any(s in opts.sections for s in ("stages", "inference")):
+    from bevodom_jax import models
+
+    model = models.build_model(cfg.model)
+    images, K, cam_to_ego = (jnp.asarray(x) for x in model_inputs(cfg.data, max(batches)))
+    variables = jax.jit(lambda key: model.init({"params": key, "dropout": key}, images, K,
+                                               cam_to_ego, train=False))(jax.random.key(0))
+
+  if "stages" in opts.sections:
+    log(f"stages ({opts.config}, B = {max(batches)} pairs): composition check ...")
+    composition = check_stage_composition(model, cfg.model, variables, images, K, cam_to_ego)
+    chain = composition.pop("chain")
+    results["composition"] = composition
+    for impl, res in composition.items():
+      log(f"  stages with correlation[{impl}] == full model: {res['ok']}")
+    stage_rows = [place(row) for row in bench_stages(
+        chain, model_stages(cfg.model, cfg.data.image_hw), budget_s=opts.budget_s)]
+    results["stages"] = stage_rows
+    log(format_table(stage_rows))
+
+  if "inference" in opts.sections:
+    infer_batches = tuple(opts.inference_batches) or tuple(sorted({1, max(batches)}))
+    rows = [place(bench_inference(model, variables, cfg.data, b, budget_s=opts.budget_s))
+            for b in infer_batches]
+    results["inference"] = rows
+    log(format_table(rows))
+    for row in rows:
+      log(f"  inference B={row['pairs']}: {row['frames_per_s']:.2f} frames/s (pairs/s)")
+
+  if "train" in opts.sections or "scaling" in opts.sections:
+    from bevodom_jax import sharding as sharding_lib
+
+    one_device = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
+    train_rows = []
+    for b in (batches if "scaling" in opts.sections else batches[:1]):
+      log(f"train step ({opts.config}, B = {b}, 1 device) ...")
+      train_rows.append(place(bench_train_step(cfg, one_device, b, budget_s=opts.budget_s)))
+      log(f"  {train_rows[-1]['pairs_per_s']:.2f} pairs/s, compile "
+          f"{train_rows[-1]['compile_s']:.1f} s")
+    results["train"] = train_rows
+    if "scaling" in opts.sections and opts.devices > 1:
+      batch = max(batches)
+      device_rows = [r for r in train_rows if r["batch"] == batch]
+      n = 2
+      while n <= opts.devices:
+        if batch % n == 0:
+          mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=n))
+          log(f"train step ({opts.config}, B = {batch}, {n} devices) ...")
+          device_rows.append(bench_train_step(cfg, mesh, batch, budget_s=opts.budget_s))
+          log(f"  {device_rows[-1]['pairs_per_s']:.2f} pairs/s")
+        n *= 2
+      results["device_scaling"] = device_rows
+    log(format_table(train_rows + results.get("device_scaling", [])[1:]))
+
+  if "memory" in opts.sections:
+    log(f"memory: shape-only compile of the {opts.memory_config} train step at batch "
+        f"{opts.memory_batch} ...")
+    results["memory"] = train_step_memory(_config(opts.memory_config), opts.memory_batch)
+    log(f"  peak {results['memory']['peak_bytes'] / GIB:.2f} GiB (compile "
+        f"{results['memory']['compile_s']:.1f} s)")
+
+  if "allocators" in opts.sections:
+    if allocator_runner is None or platform.system() != "Linux" or not cpu:
+      results["allocators"] = {"skipped": "Linux CPU only, and needs the CLI's subprocess runner"}
+    else:
+      batch = opts.allocator_batch or max(batches)
+      runs = {}
+      for name, preload in (("default", ""), ("tcmalloc", TCMALLOC_PATH)):
+        if preload and not os.path.exists(preload):
+          runs[name] = {"skipped": f"{preload} missing: apt-get install -y libtcmalloc-minimal4"}
+          continue
+        log(f"allocator {name}: train step in a subprocess ...")
+        runs[name] = allocator_runner(opts.config, batch, opts.budget_s, preload)
+        if "pairs_per_s" in runs[name]:
+          log(f"  {name}: {runs[name]['pairs_per_s']:.2f} pairs/s")
+      results["allocators"] = runs
+
+  results["targets"] = targets(results)
+  return results
+
+
+def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
+  """The issue's targets, each {name, value, goal, met} (met None: not measurable here)."""
+  out = []
+  limits = results.get("limits")
+  rows = results.get("kernels", [])
+  bandwidth = limits["bandwidth"]["bytes_per_s"] if limits else None
+  peak = limits["gemm"]["flop_per_s"] if limits else None
+
+  def row_of(kernel, variant, mode="fwd+bwd", where=None):
+    for r in rows:
+      if (r.get("kernel") == kernel and r.get("variant") == variant and r.get("mode") == mode
+          and (where is None or r.get("where") == where) and not r.get("skipped")):
+        return r
+    return None
+
+  defaults = results.get("defaults", {})
+  if rows and defaults:
+    splat = defaults["lift_splat"]["configured"]
+    fused, cumsum = row_of("lift_splat", splat), row_of("lift_splat", "cumsum")
+    if fused and cumsum:
+      ratio = fused["median_s"] / cumsum["median_s"]
+      out.append({"name": f"lift-splat fwd+bwd [{splat}] / [cumsum]", "value": ratio,
+                  "goal": "<= 0.1", "met": ratio <= 0.1})
+    if fused and bandwidth:
+      lifted_s = fused["lifted_bytes"] / bandwidth
+      ratio = fused["median_s"] / lifted_s
+      out.append({"name": f"lift-splat fwd+bwd [{splat}] / (lifted tensor bytes / bandwidth)",
+                  "value": ratio, "goal": "<= 4", "met": ratio <= 4.0})
+      ratio = fused["median_s"] / (fused["must_bytes"] / bandwidth)
+      out.append({"name": f"lift-splat fwd+bwd [{splat}] / (inputs + outputs bytes / bandwidth)"
+                          " (never materialised)", "value": ratio, "goal": "report",
+                  "met": None})
+    impl = defaults["correlation"]["configured"]
+    fastest = defaults["correlation"]["fastest_crop"]
+    mine, best = row_of("correlation", impl, where="crop+halo"), row_of(
+        "correlation", fastest, where="crop+halo")
+    if mine and best:
+      ratio = mine["median_s"] / best["median_s"]
+      out.append({"name": f"correlation crop fwd+bwd [{impl}, default] / fastest [{fastest}]",
+                  "value": ratio, "goal": "<= 2", "met": ratio <= 2.0})
+  cpu = results["machine"]["backend"] == "cpu"
+  for stage in results.get("stages", []):
+    if stage["variant"] == "backbone_fpn" and stage.get("fraction_of_gemm") is not None:
+      out.append({"name": f"backbone + FPN forward ({results['config']}) FLOP/s / GEMM FLOP/s",
+                  "value": stage["fraction_of_gemm"], "goal": ">= 0.8 (CPU)",
+                  "met": stage["fraction_of_gemm"] >= 0.8 if cpu else None})
+  for row in results.get("train", [])[:1]:
+    if row.get("fraction_of_gemm") is not None:
+      out.append({"name": f"train step ({results['config']}, B = {row['batch']}) FLOP/s / GEMM "
+                          "FLOP/s", "value": row["fraction_of_gemm"], "goal": ">= 0.4 (CPU)",
+                  "met": row["fraction_of_gemm"] >= 0.4 if cpu else None})
+  memory = results.get("memory")
+  if memory and memory.get("peak_bytes"):
+    out.append({"name": f"{memory['config']} train step B = {memory['batch']} peak memory (GB, "
+                        f"{memory['backend']} memory_analysis)",
+                "value": memory["peak_bytes"] / 1e9, "goal": "<= 80 GB", "met":
+                memory["peak_bytes"] <= 80e9})
+  for row in results.get("inference", []):
+    if row["pairs"] == 1:
+      paper_gpu = results["config"] == "paper" and results["machine"]["backend"] == "gpu"
+      out.append({"name": f"inference frames/s ({results['config']}, B = 1)",
+                  "value": row["frames_per_s"], "goal": "> 60 (paper, RTX 4090)",
+                  "met": row["frames_per_s"] > 60 if paper_gpu else None})
+  return out
+
+
+def markdown_section(results: dict[str, Any]) -> str:
+  """The short markdown the README quotes: machine, limits, kernels, stages, step, targets."""
+  m = results["machine"]
+  lines = [f"Measured {m['date']} on {m['cpu']} ({m['cpu_count']} cores, "
+           f"{m['memory_gib']:.0f} GiB), {m['device_kind']} backend {m['backend']}, allocator "
+           f"{m['allocator']}, jax {m['jax']}; config `{results['config']}`."]
+  limits = results.get("limits")
+  if limits:
+    lines.append(f"Limits: fp32 GEMM {_fmt_num(limits['gemm']['flop_per_s'], 'FLOP/s')} "
+                 f"(n = {limits['gemm']['n']}), bandwidth "
+                 f"{_fmt_num(limits['bandwidth']['bytes_per_s'], 'B/s')} (read + write).")
+  kernel_rows = [r for r in results.get("kernels", []) if r.get("mode") == "fwd+bwd"]
+  if kernel_rows:
+    lines.append("")
+    lines.append(markdown_table(
+        ("kernel (fwd + bwd)", "variant", "shape", "median", "p90", "bound", "of bound"),
+        [(r["kernel"] + (f" {r['where']}" if r.get("where") else ""), r["variant"],
+          r.get("shape", ""), "parity failed" if r.get("skipped") else _fmt_s(r["median_s"]),
+          "" if r.get("skipped") else _fmt_s(r["p90_s"]), r.get("bound", ""),
+          "" if r.get("fraction_of_bound") is None else f"{100 * r['fraction_of_bound']:.1f} %")
+         for r in kernel_rows]))
+  step_rows = results.get("stages", []) + results.get("inference", []) + results.get("train", [])
+  step_rows += results.get("device_scaling", [])[1:]  # the first is a train row
+  if step_rows:
+    lines.append("")
+    lines.append(markdown_table(
+        ("forward stage / step", "median", "p90", "GFLOP", "FLOP/s of GEMM", "throughput"),
+        [(r["name"], _fmt_s(r["median_s"]), _fmt_s(r["p90_s"]),
+          "-" if not r.get("flops") else f"{r['flops'] / 1e9:.2f}",
+          "-" if r.get("fraction_of_gemm") is None else f"{100 * r['fraction_of_gemm']:.1f} %",
+          (f"{r['frames_per_s']:.2f} frames/s" if "frames_per_s" in r else
+           f"{r['pairs_per_s']:.2f} pairs/s" if "pairs_per_s" in r else ""))
+         for r in step_rows]))
+  allocators = results.get("allocators", {})
+  timed = {k: v for k, v in allocators.items() if isinstance(v, dict) and "pairs_per_s" in v}
+  if timed:
+    lines.append("")
+    lines.append("Allocator (train step in a subprocess): " + ", ".join(
+        f"{k} {v['pairs_per_s']:.2f} pairs/s (median {_fmt_s(v['median_s'])})"
+        for k, v in timed.items()) + ".")
+  if results.get("targets"):
+    lines.append("")
+    lines.append(markdown_table(
+        ("target", "measured", "goal", "met"),
+        [(t["name"], f"{t['value']:.3g}", t["goal"],
+          "n/a here" if t["met"] is None else ("yes" if t["met"] else "no"))
+         for t in results["targets"]]))
+  return "\n".join(lines) + "\n"

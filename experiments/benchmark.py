@@ -1,0 +1,137 @@
+"""Offline JIT benchmark: the machine's limits, kernel variants, model stages, train step.
+
+    python -m experiments.benchmark [--config NAME] [--batch N ...] [--devices N] [--json OUT]
+                                    [--markdown OUT] [--only SECTION ...] [--budget SECONDS]
+
+Everything is AOT-compiled (`jit(...).lower(...).compile()`, timed on its own), warmed up and
+timed with `block_until_ready`: median and p90, `cost_analysis()` FLOPs and bytes,
+`memory_analysis()` peak. See `bevodom_jax/benchmark.py` and README "Benchmarks".
+
+Sections (`--only`, default all): limits (fp32 GEMM FLOP/s, copy bandwidth), kernels (lift-splat
+splats and correlation forms, parity-checked before timing, at the `--kernel-config` shapes),
+stages (backbone + FPN, depth/context heads, lift-splat, correlation, decoder), inference
+(frames/s), train (pairs/s), scaling (train step vs `--batch` values and vs 1, 2, 4, ..
+`--devices`), memory (`--memory-config` train step at `--memory-batch`, shape-only compile),
+allocators (Linux CPU: the train step in subprocesses with the default allocator and with
+tcmalloc preloaded).
+
+`--devices N` sets `--xla_force_host_platform_device_count=N` before JAX starts (on CPU the
+devices are simulated: the scaling shows the overhead only). The default run takes ~10 minutes
+on a 2-core CPU.
+
+GPU (paper numbers, frames/s beside the paper's > 60 fps on an RTX 4090):
+    python -m experiments.benchmark --config paper --batch 16 --only limits kernels stages \
+        inference train memory --json runs/benchmark-gpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+_SECTIONS = ("limits", "kernels", "stages", "inference", "train", "scaling", "memory",
+             "allocators")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+  parser = argparse.ArgumentParser(prog="python -m experiments.benchmark",
+                                   description=__doc__.split("\n\n")[0])
+  parser.add_argument("--config", default=None,
+                      help="preset for stages/inference/train (default: cpu on CPU, else paper)")
+  parser.add_argument("--batch", type=int, nargs="+", default=None,
+                      help="global train batch(es) in pairs (default: the preset's batch_size)")
+  parser.add_argument("--devices", type=int, default=1,
+                      help="mesh size of the train rows; on CPU also the simulated device count")
+  parser.add_argument("--only", nargs="+", choices=_SECTIONS, default=None, metavar="SECTION",
+                      help=f"sections to run (default all): {' '.join(_SECTIONS)}")
+  parser.add_argument("--budget", type=float, default=2.0,
+                      help="timed seconds per row (at least 3 calls; 2 when one call is slower)")
+  parser.add_argument("--kernel-config", default="paper", help="preset of the kernel shapes")
+  parser.add_argument("--kernel-images", type=int, default=8,
+                      help="lift-splat images per call (correlation: half as many pairs)")
+  parser.add_argument("--memory-config", default="paper")
+  parser.add_argument("--memory-batch", type=int, default=16)
+  parser.add_argument("--json", default=None, help="write the results here (atomic)")
+  parser.add_argument("--markdown", default=None, help="write the README section here (atomic)")
+  args = parser.parse_args(argv)
+  if args.devices < 1:
+    parser.error(f"--devices: expected >= 1, got {args.devices}")
+  if args.budget <= 0:
+    parser.error(f"--budget: expected > 0, got {args.budget}")
+  if args.batch and any(b < 1 for b in args.batch):
+    parser.error(f"--batch: expected positive batches, got {args.batch}")
+  return args
+
+
+def _set_device_count(devices: int) -> None:
+  """Simulated host devices; must happen before JAX starts (bevodom_jax adds its own flag)."""
+  if "jax" in sys.modules:
+    raise RuntimeError("experiments.benchmark: --devices must be set before JAX is imported")
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+           if not f.startswith("--xla_force_host_platform_device_count")]
+  if devices > 1:
+    flags.append(f"--xla_force_host_platform_device_count={devices}")
+  os.environ["XLA_FLAGS"] = " ".join(flags)
+
+
+def _write_atomic(path: str, text: str) -> None:
+  directory = os.path.dirname(os.path.abspath(path))
+  os.makedirs(directory, exist_ok=True)
+  with tempfile.NamedTemporaryFile("w", dir=directory, delete=False, suffix=".tmp") as f:
+    f.write(text)
+    tmp = f.name
+  os.replace(tmp, path)
+
+
+def _allocator_runner(config: str, batch: int, budget_s: float, preload: str) -> dict:
+  """The train step alone in a fresh interpreter with LD_PRELOAD=preload; returns its row."""
+  cache = os.path.join(tempfile.gettempdir(), "bevodom_benchmark_jax_cache")
+  with tempfile.TemporaryDirectory() as tmp:
+    out = os.path.join(tmp, "train.json")
+    env = dict(os.environ, LD_PRELOAD=preload, JAX_COMPILATION_CACHE_DIR=cache,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    if not preload:
+      env.pop("LD_PRELOAD")
+    cmd = [sys.executable, "-m", "experiments.benchmark", "--config", config, "--batch",
+           str(batch), "--only", "train", "--budget", str(budget_s), "--json", out]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+      return {"error": f"exit {done.returncode}: {done.stderr[-2000:]}"}
+    with open(out) as f:
+      result = json.load(f)
+  row = result["train"][0]
+  row["allocator"] = result["machine"]["allocator"]
+  return row
+
+
+def main(argv=None) -> int:
+  args = parse_args(argv)
+  _set_device_count(args.devices)
+  import bevodom_jax  # noqa: F401  (before jax: XLA CPU workaround flags, DESIGN.md)
+  import jax
+
+  from bevodom_jax import benchmark
+
+  config = args.config or ("cpu" if jax.default_backend() == "cpu" else "paper")
+  opts = benchmark.Options(
+      config=config, batches=tuple(args.batch or ()), devices=args.devices,
+      sections=tuple(args.only or benchmark.SECTIONS), budget_s=args.budget,
+      kernel_config=args.kernel_config, kernel_images=args.kernel_images,
+      memory_config=args.memory_config, memory_batch=args.memory_batch)
+  results = benchmark.run_benchmark(opts, log=lambda s: print(s, flush=True),
+                                    allocator_runner=_allocator_runner)
+  markdown = benchmark.markdown_section(results)
+  print("\n" + markdown)
+  if args.json:
+    _write_atomic(args.json, json.dumps(results, indent=1, default=str) + "\n")
+  if args.markdown:
+    _write_atomic(args.markdown, markdown)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

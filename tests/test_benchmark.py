@@ -1,0 +1,192 @@
+"""The benchmark harness (bevodom_jax/benchmark.py, experiments/benchmark.py) on tiny configs.
+
+Checks that every part runs, that the numbers it derives are consistent (FLOPs of a known matmul,
+bytes of a known copy, roofline arithmetic) and that every kernel variant passes parity. Nothing
+here asserts a speed.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bevodom_jax import benchmark, correlation, lss
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def fast_compiles():
+  """The smoke model's compiles are slow with full optimisation (see tests/test_models.py); the
+  harness test checks plumbing and values, not speed."""
+  previous = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield
+  jax.config.update("jax_disable_most_optimizations", previous)
+
+
+def test_time_calls_counts_and_stats():
+  calls = []
+
+  def call():
+    calls.append(1)
+    return jnp.zeros(())
+
+  timing = benchmark.time_calls(call, budget_s=0.0, min_iters=4, max_iters=10, warmup=0)
+  assert timing["iterations"] == 4 and len(calls) == 4
+  assert timing["min_s"] <= timing["median_s"] <= timing["p90_s"]
+  # A warm-up call longer than the whole budget: 2 timed calls are enough.
+  timing = benchmark.time_calls(call, budget_s=0.0, min_iters=4, max_iters=10, warmup=2)
+  assert timing["iterations"] == 2 and len(calls) == 8
+  timing = benchmark.time_calls(call, budget_s=1e9, min_iters=1, max_iters=7, warmup=0)
+  assert timing["iterations"] == 7
+
+
+def test_compile_aot_cost_and_memory_of_a_matmul():
+  a = jnp.ones((64, 32), jnp.float32)
+  b = jnp.ones((32, 16), jnp.float32)
+  compiled = benchmark.compile_aot(jnp.matmul, a, b)
+  assert compiled.compile_s > 0 and compiled.lower_s > 0
+  assert compiled.flops == pytest.approx(2 * 64 * 32 * 16, rel=0.01)
+  assert compiled.memory["argument_size_in_bytes"] == (64 * 32 + 32 * 16) * 4
+  assert compiled.memory["output_size_in_bytes"] == 64 * 16 * 4
+  assert compiled.memory["peak_bytes"] >= (64 * 32 + 32 * 16 + 64 * 16) * 4
+  np.testing.assert_allclose(np.asarray(compiled(a, b)), 32.0)
+  # Shape-only compile gives the same numbers.
+  shapes = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in (a, b)]
+  assert benchmark.compile_aot(jnp.matmul, *shapes).flops == compiled.flops
+
+
+def test_fwd_bwd_matches_vjp():
+  fn = lambda x, y, z: jnp.sin(x) * y + z
+  x, y, z = (jnp.linspace(0.1, 1.0, 5) * k for k in (1.0, 2.0, 3.0))
+  g = jnp.arange(5.0)
+  out, (dx, dz) = jax.jit(benchmark.fwd_bwd(fn, (0, 2)))(x, y, z, g)
+  np.testing.assert_allclose(out, fn(x, y, z), rtol=1e-6)
+  np.testing.assert_allclose(dx, jnp.cos(x) * y * g, rtol=1e-6)
+  np.testing.assert_allclose(dz, g, rtol=1e-6)
+
+
+def test_limits_tiny():
+  gemm = benchmark.measure_gemm((64, 128), budget_s=0.01)
+  assert gemm["flop_per_s"] > 0 and gemm["n"] in (64, 128) and len(gemm["per_size"]) == 2
+  bandwidth = benchmark.measure_bandwidth(4 * 2**20, budget_s=0.01)
+  assert bandwidth["bytes_per_s"] > 0 and bandwidth["bytes"] == 4 * 2**20
+  assert bandwidth["copy_correct"] and bandwidth["in_place"]
+
+
+def test_roofline_arithmetic():
+  limits = {"gemm": {"flop_per_s": 1e11}, "bandwidth": {"bytes_per_s": 1e10}}
+  compute = benchmark.roofline({"flops": 1e10, "must_bytes": 1e6, "median_s": 0.5}, limits)
+  assert compute["bound"] == "compute" and compute["bound_s"] == pytest.approx(0.1)
+  assert compute["fraction_of_bound"] == pytest.approx(0.2)
+  assert compute["fraction_of_gemm"] == pytest.approx(0.2)
+  memory = benchmark.roofline({"flops": 1e6, "must_bytes": 1e9, "median_s": 0.2}, limits)
+  assert memory["bound"] == "memory" and memory["fraction_of_bound"] == pytest.approx(0.5)
+
+
+def test_targets_from_rows():
+  rows = [{"kernel": "lift_splat", "variant": "matmul", "mode": "fwd+bwd", "median_s": 0.2,
+           "lifted_bytes": 1e9, "must_bytes": 1e7},
+          {"kernel": "lift_splat", "variant": "cumsum", "mode": "fwd+bwd", "median_s": 4.0},
+          {"kernel": "correlation", "variant": "slice", "where": "crop+halo", "mode": "fwd+bwd",
+           "median_s": 0.03},
+          {"kernel": "correlation", "variant": "banded", "where": "crop+halo", "mode": "fwd+bwd",
+           "median_s": 0.01}]
+  results = {"machine": {"backend": "cpu"}, "config": "cpu", "kernels": rows,
+             "limits": {"gemm": {"flop_per_s": 1e11}, "bandwidth": {"bytes_per_s": 1e10}},
+             "defaults": {"lift_splat": {"configured": "matmul"},
+                          "correlation": {"configured": "slice", "fastest_crop": "banded"}},
+             "memory": {"config": "paper", "batch": 16, "backend": "cpu", "peak_bytes": 81e9}}
+  by_goal = {t["goal"]: t for t in benchmark.targets(results)}
+  assert by_goal["<= 0.1"]["value"] == pytest.approx(0.05) and by_goal["<= 0.1"]["met"]
+  assert by_goal["<= 4"]["value"] == pytest.approx(2.0) and by_goal["<= 4"]["met"]
+  assert by_goal["<= 2"]["value"] == pytest.approx(3.0) and not by_goal["<= 2"]["met"]
+  assert not by_goal["<= 80 GB"]["met"]
+  assert benchmark.fastest_variant(rows, "correlation", where="crop+halo") == "banded"
+
+
+def test_harness_runs_smoke(fast_compiles):
+  opts = benchmark.Options(
+      config="smoke", batches=(2,), sections=("limits", "kernels", "stages", "inference", "train",
+                                              "memory", "allocators"),
+      budget_s=0.02, kernel_config="smoke", kernel_images=2, gemm_sizes=(64,),
+      bandwidth_bytes=2**20, memory_config="smoke", memory_batch=2, inference_batches=(1,))
+  runner_calls = []
+
+  def fake_runner(config, batch, budget_s, preload):
+    runner_calls.append((config, batch, preload))
+    return {"pairs_per_s": 1.0, "median_s": 1.0}
+
+  logs = []
+  results = benchmark.run_benchmark(opts, log=logs.append, allocator_runner=fake_runner)
+  json.dumps(results)  # JSON-ready
+  # Every variant passed parity and was timed.
+  for kind, names in (("lift_splat", lss.SPLATS), ("correlation", correlation.IMPLS)):
+    assert set(results["parity"][kind]) == set(names)
+    assert all(r["ok"] for r in results["parity"][kind].values()), results["parity"][kind]
+  kernel_rows = results["kernels"]
+  assert not any(r.get("skipped") for r in kernel_rows)
+  assert len(kernel_rows) == 2 * len(lss.SPLATS) + 2 * 2 * len(correlation.IMPLS)
+  for row in kernel_rows:
+    assert row["median_s"] > 0 and row["iterations"] >= 2 and row["parity_ok"]
+    assert row["bound"] in ("compute", "memory") and row["fraction_of_bound"] > 0
+  assert all(r["cross_check_rel_err"] < 1e-4 for r in kernel_rows if r["kernel"] == "lift_splat")
+  assert results["defaults"]["correlation"]["configured"] == correlation.default_impl()
+  # Stages compose to the full model with every correlation form.
+  assert set(results["composition"]) == {"default", *correlation.IMPLS}
+  assert all(r["ok"] for r in results["composition"].values()), results["composition"]
+  assert [r["variant"] for r in results["stages"]] == ["backbone_fpn", "depth_heads",
+                                                       "lift_splat", "correlation", "decoder"]
+  assert results["stages"][0]["flops"] > 0
+  (infer,) = results["inference"]
+  assert infer["pairs"] == 1 and infer["frames_per_s"] > 0
+  (train,) = results["train"]
+  assert train["finite"] and train["batch"] == 2 and train["pairs_per_s"] > 0
+  assert train["flops"] > results["stages"][0]["flops"]  # fwd + bwd of 2 pairs > 1 fwd stage
+  assert results["memory"]["peak_bytes"] > results["memory"]["state_bytes"] > 0
+  assert [c[2] for c in runner_calls][:1] == [""]  # default allocator first
+  assert results["allocators"]["default"]["pairs_per_s"] == 1.0
+  names = {t["name"] for t in results["targets"]}
+  assert any("cumsum" in n for n in names) and any("peak memory" in n for n in names)
+  table = benchmark.format_table(kernel_rows)
+  assert all(f"lift_splat[{s}] fwd+bwd" in table for s in lss.SPLATS)
+  section = benchmark.markdown_section(results)
+  assert "Limits: fp32 GEMM" in section and "allocator" in section and "| target |" in section
+
+
+def test_unknown_section_is_an_error():
+  with pytest.raises(ValueError, match="unknown"):
+    benchmark.run_benchmark(benchmark.Options(sections=("limits", "warp-drive")))
+
+
+def test_cli_limits_with_simulated_devices(tmp_path):
+  out = tmp_path / "limits.json"
+  md = tmp_path / "section.md"
+  env = dict(os.environ, XLA_FLAGS="")  # the CLI sets the device count itself
+  done = subprocess.run(
+      [sys.executable, "-m", "experiments.benchmark", "--only", "limits", "--devices", "3",
+       "--budget", "0.01", "--json", str(out), "--markdown", str(md)],
+      cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+  assert done.returncode == 0, done.stderr[-3000:]
+  results = json.loads(out.read_text())
+  assert results["machine"]["device_count"] == 3
+  assert "xla_cpu_experimental_ynn_fusion_type" in results["machine"]["xla_flags"]
+  assert results["limits"]["gemm"]["flop_per_s"] > 0
+  assert "Limits: fp32 GEMM" in md.read_text()
+
+
+def test_cli_rejects_bad_flags():
+  from experiments import benchmark as cli
+
+  with pytest.raises(SystemExit):
+    cli.parse_args(["--devices", "0"])
+  with pytest.raises(SystemExit):
+    cli.parse_args(["--only", "nope"])
+  with pytest.raises(RuntimeError, match="before JAX"):
+    cli._set_device_count(2)  # JAX is already imported in this process
