@@ -156,6 +156,9 @@ class TrainConfig:
   eval_every: int = 0  # 0: only at the end
   # Stop with a clear error on NaN/inf loss or gradients.
   halt_on_nonfinite: bool = True
+  # Train/eval step form (bevodom_jax/train.py): "shard_map" (per-device body, explicit pmean;
+  # only all-reduce collectives) or "jit" (GSPMD partitions the global-batch body).
+  step_form: str = "shard_map"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,551 @@
+"""Training: `TrainState`, optimiser, the sharded train/eval steps and `train_and_evaluate`.
+
+Data parallelism over one `('data',)` mesh (`bevodom_jax.sharding`): params, BatchNorm statistics
+and optimiser state replicated, batches sharded on their leading axis. The step body is written
+once and runs in two forms:
+
+- "shard_map" (default, `train.step_form`): `jax.shard_map` over `'data'`; the body sees the
+  device-local batch, casts the params to device-varying, and reduces gradients and metrics with
+  an explicit `lax.pmean`; BatchNorm reduces its statistics over `'data'`
+  (`build_model(..., bn_axis_name="data")`). The only collectives are these all-reduces.
+- "jit": `jax.jit` with explicit in/out shardings; the body sees the global batch and GSPMD
+  partitions it. Same numbers, but XLA's partitioner all-gathers activations around grouped
+  convolutions and the transpose of edge padding (DESIGN.md), so it is not the default.
+
+Both give global-batch BatchNorm statistics and global-batch means (tests/test_sharding.py).
+Dropout keys: `fold_in(key, step)` under jit (one mask over the global batch), additionally
+`fold_in(., axis_index)` under shard_map, so the two forms draw different masks (same
+distribution); the equality tests run with dropout off.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import inspect
+import json
+import logging
+import os
+import time
+from typing import Any, Callable, Iterator
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, PartitionSpec as P
+
+from bevodom_jax import checkpoint as checkpoint_lib
+from bevodom_jax import config as config_lib
+from bevodom_jax import distributed
+from bevodom_jax import sharding as sharding_lib
+from bevodom_jax import writer as writer_lib
+
+logger = logging.getLogger(__name__)
+
+Batch = dict[str, Any]
+# Batch fields the train step reads (the input pipeline may send more; they are ignored).
+TRAIN_KEYS = ("images", "K", "cam_to_ego", "rel_3dof")
+EVAL_KEYS = ("images", "K", "cam_to_ego", "rel_3dof", "mask")
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything a step changes. The model and the optax transform stay outside (static)."""
+
+  step: jax.Array  # i32[]: number of updates applied
+  params: Any
+  batch_stats: Any
+  opt_state: Any
+
+
+# ---------------------------------------------------------------------------------------------
+# Optimiser.
+
+
+def make_lr_schedule(train_cfg: config_lib.TrainConfig) -> optax.Schedule:
+  """lr(step) = learning_rate * min(1, (step + 1) / warmup_steps) * lr_decay ** (step / lr_decay_steps).
+
+  Linear warmup (the first update already uses lr / warmup_steps), then the continuous
+  exponential decay of R§6 (the authors' per-epoch `ExponentialLR(0.95)` with epochs counted as
+  `lr_decay_steps` steps, not staircased).
+  """
+  if train_cfg.lr_decay_steps < 1:
+    raise ValueError(f"train.lr_decay_steps: expected >= 1, got {train_cfg.lr_decay_steps}")
+  if not 0.0 < train_cfg.lr_decay <= 1.0:
+    raise ValueError(f"train.lr_decay: expected in (0, 1], got {train_cfg.lr_decay}")
+  if train_cfg.warmup_steps < 0:
+    raise ValueError(f"train.warmup_steps: expected >= 0, got {train_cfg.warmup_steps}")
+  lr, decay = train_cfg.learning_rate, train_cfg.lr_decay
+  decay_steps, warmup = train_cfg.lr_decay_steps, train_cfg.warmup_steps
+
+  def schedule(step):
+    step = jnp.asarray(step, jnp.float32)
+    factor = decay ** (step / decay_steps)
+    if warmup > 0:
+      factor = factor * jnp.minimum(1.0, (step + 1.0) / warmup)
+    return lr * factor
+
+  return schedule
+
+
+def make_optimizer(train_cfg: config_lib.TrainConfig) -> optax.GradientTransformation:
+  """R§6: `chain([clip_by_global_norm], add_decayed_weights(wd), adam(schedule))`.
+
+  Coupled L2 (torch `Adam(weight_decay=...)`: the decay term goes through Adam's moments), not
+  AdamW; applied to every parameter as torch does. Clipping (on the raw gradients, as
+  `clip_grad_norm_` before `optimizer.step()`) only when `grad_clip_norm > 0`.
+  """
+  parts = []
+  if train_cfg.grad_clip_norm > 0:
+    parts.append(optax.clip_by_global_norm(train_cfg.grad_clip_norm))
+  parts.append(optax.add_decayed_weights(train_cfg.weight_decay))
+  parts.append(optax.adam(make_lr_schedule(train_cfg)))
+  return optax.chain(*parts)
+
+
+# The TrainConfig fields `make_optimizer` reads; the others (steps, logging, ...) are dropped from
+# the compile-cache keys so that runs differing only there share one compiled step.
+_OPTIMIZER_FIELDS = ("learning_rate", "weight_decay", "lr_decay", "lr_decay_steps", "warmup_steps",
+                     "grad_clip_norm")
+
+
+def _optimizer_cfg(train_cfg: config_lib.TrainConfig) -> config_lib.TrainConfig:
+  return config_lib.TrainConfig(**{name: getattr(train_cfg, name) for name in _OPTIMIZER_FIELDS})
+
+
+# ---------------------------------------------------------------------------------------------
+# Model and state.
+
+
+def build_model(model_cfg: config_lib.ModelConfig, bn_axis_name: str | None = None):
+  """`models.build_model`, with BatchNorm reducing over `bn_axis_name` when given."""
+  from bevodom_jax import models
+
+  if bn_axis_name is None:
+    return models.build_model(model_cfg)
+  if "bn_axis_name" not in inspect.signature(models.build_model).parameters:
+    raise NotImplementedError(
+        "the shard_map train step needs models.build_model(model_cfg, bn_axis_name=...) so that "
+        "BatchNorm uses global-batch statistics (DESIGN.md, 'Module contracts')")
+  return models.build_model(model_cfg, bn_axis_name=bn_axis_name)
+
+
+def dummy_inputs(data_cfg: config_lib.DataConfig, batch: int = 1) -> tuple[jax.Array, ...]:
+  """Shape-only model inputs: images f32[B, 2, H, W, 3], a plausible K, the KITTI cam_to_ego."""
+  height, width = data_cfg.image_hw
+  images = jnp.zeros((batch, 2, height, width, 3), jnp.float32)
+  K = jnp.array([[width, 0.0, (width - 1) / 2], [0.0, width, (height - 1) / 2], [0.0, 0.0, 1.0]],
+                jnp.float32)
+  # Camera (x right, y down, z forward) -> ego (x forward, y left, z up); DESIGN.md "Frames".
+  cam_to_ego = jnp.array([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], jnp.float32)
+  return images, jnp.broadcast_to(K, (batch, 3, 3)), jnp.broadcast_to(cam_to_ego, (batch, 4, 4))
+
+
+def _init_fn(model_cfg: config_lib.ModelConfig, optimizer_cfg: config_lib.TrainConfig,
+             data_cfg: config_lib.DataConfig) -> Callable[[jax.Array], TrainState]:
+  model = build_model(model_cfg)
+  tx = make_optimizer(optimizer_cfg)
+
+  def init(rng: jax.Array) -> TrainState:
+    params_rng, dropout_rng = jax.random.split(rng)
+    variables = model.init({"params": params_rng, "dropout": dropout_rng},
+                           *dummy_inputs(data_cfg), train=False)
+    params = variables["params"]
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params))
+
+  return init
+
+
+def _init_key(cfg: config_lib.Config) -> tuple:
+  """The config parts the initial state depends on (hashable; the cache key of its compile)."""
+  return (cfg.model, _optimizer_cfg(cfg.train),
+          config_lib.DataConfig(image_hw=cfg.data.image_hw))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_init(model_cfg, optimizer_cfg, data_cfg, mesh: Mesh):
+  init = _init_fn(model_cfg, optimizer_cfg, data_cfg)
+  abstract = jax.eval_shape(init, jax.random.key(0))
+  return jax.jit(init, out_shardings=sharding_lib.replicated_like(abstract, mesh))
+
+
+def init_rngs(seed: int) -> tuple[jax.Array, jax.Array]:
+  """(init key, dropout base key) from `train.seed`; the train step folds the step into the latter."""
+  init_rng, dropout_rng = jax.random.split(jax.random.key(seed))
+  return init_rng, dropout_rng
+
+
+def abstract_train_state(cfg: config_lib.Config, mesh: Mesh) -> TrainState:
+  """The state's shapes/dtypes, each leaf carrying its (replicated) sharding on `mesh`."""
+  abstract = jax.eval_shape(_init_fn(*_init_key(cfg)), jax.random.key(0))
+  rep = sharding_lib.replicated(mesh)
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), abstract)
+
+
+def create_train_state(cfg: config_lib.Config, mesh: Mesh, rng: jax.Array) -> TrainState:
+  """Initialises the state shape-first: `eval_shape` -> shardings -> `jit(init, out_shardings)`.
+
+  Every leaf comes out replicated on `mesh` (all processes compute the same init from `rng`).
+  """
+  init = _jitted_init(*_init_key(cfg), mesh)
+  return init(sharding_lib.put_replicated(rng, mesh))
+
+
+# ---------------------------------------------------------------------------------------------
+# Steps (pure bodies).
+
+
+def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, loss_cfg,
+               schedule, axis_name: str | None = None) -> tuple[TrainState, dict[str, jax.Array]]:
+  """One optimiser update on `batch` (global under jit, device-local under shard_map).
+
+  Args:
+    state: the replicated `TrainState`.
+    batch: `images f32[B, 2, H, W, 3]`, `K f32[B, 3, 3]`, `cam_to_ego f32[B, 4, 4]`,
+      `rel_3dof f32[B, 3]` (other keys ignored; training batches have no padding).
+    rng: the dropout base key; the step (and under shard_map the device index) is folded in.
+    axis_name: None under jit; the mesh axis under shard_map (explicit pmean of grads/metrics).
+  Returns:
+    (new state, metrics): scalar global-batch means: `loss` and every loss term, `grad_norm`,
+    `param_norm`, `lr` (the rate this update used), `finite` (loss and gradients finite).
+  """
+  from bevodom_jax import losses
+
+  rng = jax.random.fold_in(rng, state.step)
+  if axis_name is not None:
+    rng = jax.random.fold_in(rng, jax.lax.axis_index(axis_name))
+
+  def loss_fn(params):
+    variables = {"params": params, "batch_stats": state.batch_stats}
+    (pose, _), new_vars = model.apply(variables, batch["images"], batch["K"], batch["cam_to_ego"],
+                                      train=True, rngs={"dropout": rng},
+                                      mutable=["batch_stats"])
+    pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
+    loss, terms = losses.pose_loss(pose, batch["rel_3dof"], loss_cfg)
+    return loss, (terms, new_vars.get("batch_stats", {}))
+
+  params = state.params
+  if axis_name is not None:
+    # Differentiate w.r.t. a device-varying copy: the gradient stays per device (no implicit
+    # psum from the replicated->varying cast) and is averaged explicitly below.
+    params = jax.lax.pcast(params, axis_name, to="varying")
+  (loss, (terms, new_batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+  terms = dict(terms, loss=loss)
+  if axis_name is not None:
+    grads = jax.lax.pmean(grads, axis_name)
+    terms = jax.lax.pmean(terms, axis_name)
+
+  updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
+  new_params = optax.apply_updates(state.params, updates)
+  grad_norm = optax.tree.norm(grads)
+  metrics = dict(terms)
+  metrics.update(
+      grad_norm=grad_norm, param_norm=optax.tree.norm(new_params), lr=schedule(state.step),
+      finite=jnp.isfinite(terms["loss"]) & jnp.isfinite(grad_norm))
+  new_state = TrainState(step=state.step + 1, params=new_params, batch_stats=new_batch_stats,
+                         opt_state=new_opt_state)
+  return new_state, metrics
+
+
+def eval_step(state: TrainState, batch: Batch, *, model, loss_cfg,
+              axis_name: str | None = None) -> tuple[dict, dict]:
+  """Inference (BatchNorm running statistics, no dropout).
+
+  Args:
+    batch: as `train_step`, plus an optional `mask bool[B]` (False on eval padding).
+  Returns:
+    (pose {"xy": f32[B, 2], "cossin": f32[B, 2]} for the rows of `batch` (sharded like it),
+    metrics: the loss terms as masked means over the GLOBAL batch, and `count` (real rows)).
+  """
+  from bevodom_jax import losses
+
+  variables = {"params": state.params, "batch_stats": state.batch_stats}
+  pose, _ = model.apply(variables, batch["images"], batch["K"], batch["cam_to_ego"], train=False)
+  pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
+  mask = batch.get("mask")
+  loss, terms = losses.pose_loss(pose, batch["rel_3dof"], loss_cfg, mask=mask)
+  terms = dict(terms, loss=loss)
+  rows = pose["xy"].shape[0]
+  count = jnp.sum(mask.astype(jnp.float32)) if mask is not None else jnp.float32(rows)
+  if axis_name is not None:
+    # Local masked means -> global masked means: weight by the local count (a local mean over
+    # zero rows is 0 in pose_loss, so empty shards add nothing).
+    total = jax.lax.psum(count, axis_name)
+    terms = jax.tree.map(lambda v: jax.lax.psum(v * count, axis_name) / jnp.maximum(total, 1.0),
+                         terms)
+    count = total
+  return pose, dict(terms, count=count)
+
+
+# ---------------------------------------------------------------------------------------------
+# Jitted forms (cached: the same configs and mesh share one compiled step).
+
+FORMS = ("jit", "shard_map")
+
+
+@functools.lru_cache(maxsize=32)
+def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str):
+  tx = make_optimizer(train_cfg)
+  schedule = make_lr_schedule(train_cfg)
+  rep, dat = sharding_lib.replicated(mesh), sharding_lib.data_sharded(mesh)
+  if form == "jit":
+    body = functools.partial(train_step, model=build_model(model_cfg), tx=tx, loss_cfg=loss_cfg,
+                             schedule=schedule)
+  elif form == "shard_map":
+    inner = functools.partial(train_step, model=build_model(model_cfg, sharding_lib.DATA_AXIS),
+                              tx=tx, loss_cfg=loss_cfg, schedule=schedule,
+                              axis_name=sharding_lib.DATA_AXIS)
+    body = jax.shard_map(inner, mesh=mesh, in_specs=(P(), P(sharding_lib.DATA_AXIS), P()),
+                         out_specs=(P(), P()))
+  else:
+    raise ValueError(f"train.step_form: expected one of {FORMS}, got {form!r}")
+  return jax.jit(body, in_shardings=(rep, dat, rep), out_shardings=(rep, rep),
+                 donate_argnums=(0,))
+
+
+def make_train_step(cfg: config_lib.Config, mesh: Mesh, form: str | None = None):
+  """`step(state, batch, rng) -> (state, metrics)`, jitted on `mesh`; `state` is donated.
+
+  `form` defaults to `train.step_form`. `batch` must hold exactly the train keys
+  (`select_batch(batch, TRAIN_KEYS)`).
+  """
+  form = form or cfg.train.step_form
+  return _jitted_train_step(cfg.model, cfg.loss, _optimizer_cfg(cfg.train), mesh, form)
+
+
+@functools.lru_cache(maxsize=32)
+def _jitted_eval_step(model_cfg, loss_cfg, mesh: Mesh, form: str):
+  rep, dat = sharding_lib.replicated(mesh), sharding_lib.data_sharded(mesh)
+  if form == "jit":
+    body = functools.partial(eval_step, model=build_model(model_cfg), loss_cfg=loss_cfg)
+  elif form == "shard_map":
+    inner = functools.partial(eval_step, model=build_model(model_cfg, sharding_lib.DATA_AXIS),
+                              loss_cfg=loss_cfg, axis_name=sharding_lib.DATA_AXIS)
+    body = jax.shard_map(inner, mesh=mesh, in_specs=(P(), P(sharding_lib.DATA_AXIS)),
+                         out_specs=(P(sharding_lib.DATA_AXIS), P()))
+  else:
+    raise ValueError(f"train.step_form: expected one of {FORMS}, got {form!r}")
+  return jax.jit(body, in_shardings=(rep, dat), out_shardings=(dat, rep))
+
+
+def make_eval_step(cfg: config_lib.Config, mesh: Mesh, form: str | None = None):
+  """`step(state, batch) -> (pose, metrics)`, jitted on `mesh`; pose stays sharded on `'data'`.
+
+  `form` defaults to `train.step_form`; the batch must split evenly over the mesh.
+  """
+  return _jitted_eval_step(cfg.model, cfg.loss, mesh, form or cfg.train.step_form)
+
+
+def select_batch(batch: Batch, keys: tuple[str, ...]) -> Batch:
+  missing = [k for k in keys if k not in batch and k != "mask"]
+  if missing:
+    raise KeyError(f"batch: missing field(s) {missing}; got {sorted(batch)} (DESIGN.md 'Batch "
+                   "dict')")
+  return {k: batch[k] for k in keys if k in batch}
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop.
+
+
+class NonFiniteError(FloatingPointError):
+  """Loss or gradients became NaN/inf; the message names the step."""
+
+
+def _manifest_hash(tfrecord_root: str) -> str:
+  path = os.path.join(tfrecord_root, "manifest.json") if tfrecord_root else ""
+  if not path or not os.path.exists(path):
+    return ""
+  with open(path, "rb") as f:
+    return hashlib.sha256(f.read()).hexdigest()[:16]
+
+
+def _write_json_atomic(path: str, obj: Any) -> None:
+  tmp = f"{path}.tmp-{os.getpid()}"
+  with open(tmp, "w") as f:
+    json.dump(obj, f, indent=2, sort_keys=True)
+  os.replace(tmp, path)
+
+
+def _default_train_iter_factory(cfg: config_lib.Config) -> Callable[[int], Iterator[Batch]]:
+  if not cfg.data.tfrecord_root:
+    raise ValueError("data.tfrecord_root is empty: train_and_evaluate needs the TFRecord root "
+                     "(the experiment runner sets it) or a train_iter_factory")
+  from bevodom_jax import input_pipeline
+
+  def factory(start_step: int) -> Iterator[Batch]:
+    return iter(input_pipeline.train_dataset(
+        cfg.data.tfrecord_root, cfg.data, global_batch=cfg.train.batch_size, seed=cfg.train.seed,
+        process_index=jax.process_index(), process_count=jax.process_count(),
+        start_step=start_step))
+
+  return factory
+
+
+def _scalars(metrics: dict[str, Any]) -> dict[str, float]:
+  return {k: float(np.asarray(v)) for k, v in metrics.items()}
+
+
+def train_and_evaluate(cfg: config_lib.Config, workdir: str, *,
+                       train_iter_factory: Callable[[int], Iterator[Batch]] | None = None,
+                       eval_fn: Callable[[TrainState, int], dict[str, Any]] | None = None,
+                       progress: bool = True) -> dict[str, Any]:
+  """Trains `cfg` in `workdir` (resuming from its newest good checkpoint) and evaluates.
+
+  Args:
+    cfg: the resolved config.
+    workdir: `<workdir>/{config.json, metrics.jsonl, tb/, checkpoints/<step>/...}`.
+    train_iter_factory: `factory(start_step) -> iterator` of this process's host batches
+      (`[train.batch_size / process_count, ...]` numpy dicts, DESIGN.md "Batch dict"), starting
+      at data position `start_step` (exact resume); default: `input_pipeline.train_dataset`.
+    eval_fn: `eval_fn(state, step) -> dict of scalars`, called every `train.eval_every` steps
+      and at the end.
+    progress: show the tqdm bar (process 0).
+  Returns:
+    summary: `final_step`, `start_step`, `restored_step`, `final_metrics`, `eval`,
+    `steps_per_s`, `compile_s`, `checkpoint_steps`, `workdir`.
+  Raises:
+    NonFiniteError: NaN/inf loss or gradients (with `train.halt_on_nonfinite`); the checkpoints
+      written before the bad step are kept, the bad state is never saved.
+    checkpoint_lib.CheckpointMismatchError: the workdir's checkpoint does not fit the model.
+  """
+  tc = cfg.train
+  distributed.initialize(cfg.mesh)
+  mesh = sharding_lib.make_mesh(cfg.mesh)
+  sharding_lib.check_global_batch(tc.batch_size, mesh)
+  if tc.log_every < 1:
+    raise ValueError(f"train.log_every: expected >= 1, got {tc.log_every}")
+  workdir = os.path.abspath(workdir)
+  is_main = jax.process_index() == 0
+  config_dict = config_lib.to_dict(cfg)
+  if is_main:
+    os.makedirs(workdir, exist_ok=True)
+    _write_json_atomic(os.path.join(workdir, "config.json"), config_dict)
+
+  writer = writer_lib.MetricWriter(workdir, enabled=is_main)
+  ckpt = checkpoint_lib.Checkpointer(os.path.join(workdir, "checkpoints"),
+                                     save_every=tc.checkpoint_every, keep=tc.keep_checkpoints)
+  manifest_hash = _manifest_hash(cfg.data.tfrecord_root)
+  init_rng, dropout_rng = init_rngs(tc.seed)
+
+  restored = ckpt.restore_latest(abstract_train_state(cfg, mesh), config_dict)
+  if restored is not None:
+    state, start_step = restored.state, restored.step
+    old_hash = restored.meta.get("data_manifest_hash", "")
+    if old_hash and manifest_hash and old_hash != manifest_hash:
+      logger.warning("resuming step %d on different data: manifest hash %s -> %s", start_step,
+                     old_hash, manifest_hash)
+    logger.info("restored checkpoint step %d from %s", start_step, ckpt.directory)
+  else:
+    state, start_step = create_train_state(cfg, mesh, init_rng), 0
+
+  step_fn = make_train_step(cfg, mesh)
+  rng = sharding_lib.put_replicated(dropout_rng, mesh)
+  factory = train_iter_factory or _default_train_iter_factory(cfg)
+
+  def meta(step: int) -> dict[str, Any]:
+    return {"data_manifest_hash": manifest_hash, "config_hash": config_lib.config_hash(cfg),
+            "data_position": {"start_step": step, "examples_seen": step * tc.batch_size},
+            "rng": {"seed": tc.seed, "dropout": "fold_in(split(key(seed))[1], step)"},
+            "process_count": jax.process_count(), "num_devices": mesh.size}
+
+  pending: list[tuple[int, dict[str, jax.Array]]] = []
+  last_metrics: dict[str, float] = {}
+  eval_results: dict[str, Any] = {}
+  compile_s = None
+  checkpoint_steps: list[int] = []
+  timer = {"t": time.perf_counter(), "step": start_step, "steps_per_s": None}
+
+  def flush(step: int, log: bool) -> None:
+    """Fetches the pending per-step metrics, checks them, and logs those of `step`."""
+    nonlocal last_metrics
+    if not pending:
+      return
+    fetched = jax.device_get([m for _, m in pending])
+    steps = [s for s, _ in pending]
+    pending.clear()
+    for s, m in zip(steps, fetched):
+      if not bool(m["finite"]) and tc.halt_on_nonfinite:
+        good = ckpt.latest_step()
+        raise NonFiniteError(
+            f"non-finite training at step {s}: loss={float(m['loss'])}, "
+            f"grad_norm={float(m['grad_norm'])} (lr={float(m['lr']):.3g}); stopped without "
+            f"saving it; last good checkpoint: "
+            f"{'none' if good is None else os.path.join(ckpt.directory, str(good))}")
+    last_metrics = {k: v for k, v in _scalars(fetched[-1]).items()}
+    last_metrics["finite"] = bool(fetched[-1]["finite"])
+    if log:
+      now = time.perf_counter()
+      done = step - timer["step"]
+      steps_per_s = done / max(now - timer["t"], 1e-9)
+      timer.update(t=now, step=step, steps_per_s=steps_per_s)
+      scalars = {f"train/{k}": v for k, v in last_metrics.items() if k != "finite"}
+      scalars.update({"train/steps_per_s": steps_per_s,
+                      "train/examples_per_s": steps_per_s * tc.batch_size})
+      if compile_s is not None and not writer.logged_compile:
+        scalars["train/compile_s"] = compile_s
+        writer.logged_compile = True
+      writer.write(step, scalars)
+      writer.progress_postfix(loss=last_metrics["loss"], steps_per_s=steps_per_s)
+
+  def run_eval(step: int) -> None:
+    nonlocal eval_results
+    if eval_fn is None:
+      return
+    with jax.transfer_guard("allow"):
+      result = eval_fn(state, step)
+    eval_results = dict(result or {})
+    numeric = {f"eval/{k}": float(v) for k, v in eval_results.items()
+               if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)}
+    if numeric:
+      writer.write(step, numeric)
+
+  writer.start_progress(total=tc.steps, initial=start_step, enabled=progress)
+  train_iter = factory(start_step) if start_step < tc.steps else None
+  try:
+    for step in range(start_step + 1, tc.steps + 1):
+      with jax.transfer_guard("disallow"):
+        try:
+          host_batch = select_batch(next(train_iter), TRAIN_KEYS)
+        except StopIteration:
+          raise RuntimeError(f"the training data ended at data position {step - 1} (step {step} "
+                             f"of train.steps={tc.steps}); the iterator must repeat") from None
+        batch = sharding_lib.host_to_global(host_batch, mesh, tc.batch_size)
+        if compile_s is None:
+          t0 = time.perf_counter()
+          compiled = step_fn.lower(state, batch, rng).compile()
+          compile_s = time.perf_counter() - t0
+          timer["t"] += compile_s  # steps/s excludes compilation
+        state, metrics = compiled(state, batch, rng)
+        pending.append((step, metrics))
+      writer.progress_update(1)
+      save_now = ckpt.should_save(step) or step == tc.steps
+      if step % tc.log_every == 0 or save_now:
+        flush(step, log=step % tc.log_every == 0 or step == tc.steps)
+      if save_now:
+        if ckpt.save(step, state, config_dict, meta(step), force=step == tc.steps):
+          checkpoint_steps.append(step)
+      if tc.eval_every > 0 and step % tc.eval_every == 0 and step != tc.steps:
+        run_eval(step)
+    final_step = max(start_step, tc.steps)
+    run_eval(final_step)
+  finally:
+    writer.close()
+    ckpt.close()  # waits for the async saves
+  return {
+      "workdir": workdir,
+      "start_step": start_step,
+      "restored_step": None if restored is None else restored.step,
+      "skipped_damaged_checkpoints": [] if restored is None else restored.skipped,
+      "final_step": final_step,
+      "final_metrics": last_metrics,
+      "eval": eval_results,
+      "steps_per_s": timer["steps_per_s"],
+      "compile_s": compile_s,
+      "checkpoint_steps": checkpoint_steps,
+      "num_devices": mesh.size,
+      "process_count": jax.process_count(),
+  }
