@@ -80,8 +80,11 @@ def cost_numbers(compiled) -> tuple[float | None, float | None]:
 def memory_numbers(compiled) -> dict[str, int]:
   """Sizes from `compiled.memory_analysis()`, plus `peak_bytes`.
 
-  `peak_bytes`: XLA's own peak where the backend reports one (> 0), else the upper bound
-  arguments + outputs + temporaries - aliased (donated) bytes.
+  `peak_bytes` = arguments + outputs + temporaries - aliased (donated) bytes: the device memory
+  the executable holds while it runs (the temporaries are XLA's buffer assignment, reuse
+  included). XLA's own `peak_memory_in_bytes` is kept as `xla_peak_bytes`; on CPU (jax 0.10.2) it
+  reports about the argument size only (0.85 GB for the paper train step whose temporaries are
+  40 GB), so it is not used.
   """
   try:
     stats = compiled.memory_analysis()
@@ -92,11 +95,9 @@ def memory_numbers(compiled) -> dict[str, int]:
   names = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
            "temp_size_in_bytes", "generated_code_size_in_bytes")
   out = {name: int(getattr(stats, name, 0) or 0) for name in names}
-  bound = (out["argument_size_in_bytes"] + out["output_size_in_bytes"]
-           + out["temp_size_in_bytes"] - out["alias_size_in_bytes"])
-  reported = int(getattr(stats, "peak_memory_in_bytes", 0) or 0)
-  out["peak_bytes"] = reported if reported > 0 else bound
-  out["peak_source"] = "xla" if reported > 0 else "args+outputs+temps-aliased"
+  out["peak_bytes"] = (out["argument_size_in_bytes"] + out["output_size_in_bytes"]
+                       + out["temp_size_in_bytes"] - out["alias_size_in_bytes"])
+  out["xla_peak_bytes"] = int(getattr(stats, "peak_memory_in_bytes", 0) or 0)
   return out
 
 
@@ -775,7 +776,7 @@ class Options:
   batches: tuple[int, ...] = ()
   devices: int = 1  # device scaling: the largest batch on 1, 2, 4, .. devices
   sections: tuple[str, ...] = SECTIONS
-  budget_s: float = 2.0  # timed seconds per row (at least 3 calls, 2 when one call is slower)
+  budget_s: float = 1.5  # timed seconds per row (at least 3 calls, 2 when one call is slower)
   kernel_config: str = "paper"  # preset whose shapes the kernel variants run at
   kernel_images: int = 8  # lift-splat images (correlation: half as many pairs)
   gemm_sizes: tuple[int, ...] = ()  # () -> (1024, 2048) on CPU, (4096, 8192) elsewhere
@@ -927,15 +928,24 @@ def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
       results["allocators"] = {"skipped": "Linux CPU only, and needs the CLI's subprocess runner"}
     else:
       batch = opts.allocator_batch or max(batches)
-      runs = {}
-      for name, preload in (("default", ""), ("tcmalloc", TCMALLOC_PATH)):
+      # Interleaved (default, tcmalloc, default, tcmalloc) so that load from other processes on
+      # a shared machine hits both; the first run fills a compilation cache the others reuse.
+      runs: dict[str, Any] = {}
+      for name, preload in (("default", ""), ("tcmalloc", TCMALLOC_PATH)) * 2:
         if preload and not os.path.exists(preload):
           runs[name] = {"skipped": f"{preload} missing: apt-get install -y libtcmalloc-minimal4"}
           continue
         log(f"allocator {name}: train step in a subprocess ...")
-        runs[name] = allocator_runner(opts.config, batch, opts.budget_s, preload)
-        if "pairs_per_s" in runs[name]:
-          log(f"  {name}: {runs[name]['pairs_per_s']:.2f} pairs/s")
+        row = allocator_runner(opts.config, batch, opts.budget_s, preload)
+        runs.setdefault(name, {"runs": []})["runs"].append(row)
+        if "median_s" in row:
+          log(f"  {name}: {batch / row['median_s']:.2f} pairs/s")
+      for name, entry in runs.items():
+        medians = [r["median_s"] for r in entry.get("runs", []) if "median_s" in r]
+        if medians:
+          entry["median_s"] = float(np.median(medians))
+          entry["pairs_per_s"] = batch / entry["median_s"]
+          entry["batch"] = batch
       results["allocators"] = runs
 
   results["targets"] = targets(results)
@@ -964,7 +974,8 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     if fused and cumsum:
       ratio = fused["median_s"] / cumsum["median_s"]
       out.append({"name": f"lift-splat fwd+bwd [{splat}] / [cumsum]", "value": ratio,
-                  "goal": "<= 0.1", "met": ratio <= 0.1})
+                  "value_of_minima": fused["min_s"] / cumsum["min_s"], "goal": "<= 0.1",
+                  "met": ratio <= 0.1})
     if fused and bandwidth:
       lifted_s = fused["lifted_bytes"] / bandwidth
       ratio = fused["median_s"] / lifted_s
@@ -981,7 +992,8 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     if mine and best:
       ratio = mine["median_s"] / best["median_s"]
       out.append({"name": f"correlation crop fwd+bwd [{impl}, default] / fastest [{fastest}]",
-                  "value": ratio, "goal": "<= 2", "met": ratio <= 2.0})
+                  "value": ratio, "value_of_minima": mine["min_s"] / best["min_s"],
+                  "goal": "<= 2", "met": ratio <= 2.0})
   cpu = results["machine"]["backend"] == "cpu"
   for stage in results.get("stages", []):
     if stage["variant"] == "backbone_fpn" and stage.get("fraction_of_gemm") is not None:
@@ -1012,8 +1024,8 @@ def markdown_section(results: dict[str, Any]) -> str:
   """The short markdown the README quotes: machine, limits, kernels, stages, step, targets."""
   m = results["machine"]
   lines = [f"Measured {m['date']} on {m['cpu']} ({m['cpu_count']} cores, "
-           f"{m['memory_gib']:.0f} GiB), {m['device_kind']} backend {m['backend']}, allocator "
-           f"{m['allocator']}, jax {m['jax']}; config `{results['config']}`."]
+           f"{m['memory_gib']:.0f} GiB), device {m['device_kind']} (backend {m['backend']}), "
+           f"allocator {m['allocator']}, jax {m['jax']}; config `{results['config']}`."]
   limits = results.get("limits")
   if limits:
     lines.append(f"Limits: fp32 GEMM {_fmt_num(limits['gemm']['flop_per_s'], 'FLOP/s')} "
@@ -1045,14 +1057,17 @@ def markdown_section(results: dict[str, Any]) -> str:
   timed = {k: v for k, v in allocators.items() if isinstance(v, dict) and "pairs_per_s" in v}
   if timed:
     lines.append("")
-    lines.append("Allocator (train step in a subprocess): " + ", ".join(
-        f"{k} {v['pairs_per_s']:.2f} pairs/s (median {_fmt_s(v['median_s'])})"
+    lines.append("Allocator (train step, B = " + str(next(iter(timed.values()))["batch"])
+                 + ", subprocesses run alternately): " + ", ".join(
+        f"{k} {v['pairs_per_s']:.2f} pairs/s (median of "
+        + " / ".join(_fmt_s(r["median_s"]) for r in v["runs"] if "median_s" in r) + ")"
         for k, v in timed.items()) + ".")
   if results.get("targets"):
     lines.append("")
     lines.append(markdown_table(
-        ("target", "measured", "goal", "met"),
-        [(t["name"], f"{t['value']:.3g}", t["goal"],
+        ("target (ratios of medians; of minima in brackets)", "measured", "goal", "met"),
+        [(t["name"], f"{t['value']:.3g}" + (f" ({t['value_of_minima']:.3g})"
+                                           if "value_of_minima" in t else ""), t["goal"],
           "n/a here" if t["met"] is None else ("yes" if t["met"] else "no"))
          for t in results["targets"]]))
   return "\n".join(lines) + "\n"

@@ -88,8 +88,11 @@ class LSSConfig:
   crop_x0: int = 64
   crop_y0: int = 32
   crop_shape: tuple[int, int] = (32, 64)
-  # Splat implementation: "matmul" (fused, never forms C x D x h x w) or "segment_sum".
-  splat: str = "matmul"
+  # Splat implementation (bevodom_jax/lss.py; same result): "columns" (rows of a column summed
+  # first when the cells do not depend on the image row, a level camera; else "matmul"; the
+  # fastest in README "Benchmarks"), "matmul" (fused, never forms C x D x h x w), "segment_sum",
+  # "scatter_add", "cumsum" (LSS QuickCumsum, the PyTorch baseline).
+  splat: str = "columns"
 
   @property
   def num_depth_bins(self) -> int:

@@ -12,6 +12,11 @@ Splat implementations, selected by `LSSConfig.splat`, give the same result:
   points into cells. Simple; memory heavy.
 - "scatter_add": the lifted tensor scattered with `.at[ids].add(mode="drop")`; the discarded
   segment id is out of bounds, so those updates are dropped instead of sliced off.
+- "columns": when every kept point's cell depends only on (image, depth bin, image column) -- a
+  level camera without skew (KITTI: ego x = z-depth, ego y = -(u - cx) d / fx, only ego z
+  depends on the row) -- sum each column's rows first, one [D, h] x [h, C] matmul per column,
+  then segment_sum D w column points instead of D h w. Checked in the graph
+  (`row_invariant_cells`); otherwise `lax.cond` takes the "matmul" splat. Exact either way.
 - "cumsum": LSS's "QuickCumsum" (LSS src/tools.py, REFERENCE.md §2.3), the PyTorch baseline: sort
   the lifted points of the whole batch by (image, cell), cumsum, keep the last point of each run
   and take differences of the kept prefix sums; backward = each point gets its cell's gradient
@@ -28,7 +33,7 @@ import jax.numpy as jnp
 
 from bevodom_jax import geometry
 
-SPLATS = ("matmul", "segment_sum", "scatter_add", "cumsum")
+SPLATS = ("matmul", "segment_sum", "scatter_add", "cumsum", "columns")
 
 
 def depth_bins(lss_cfg) -> jax.Array:
@@ -177,6 +182,60 @@ def _splat_cumsum(lifted: jax.Array, ids: jax.Array, num_cells: int) -> jax.Arra
   return bev.reshape(batch, num_cells + 1, channels)[:, :num_cells]  # [B, cells, C]
 
 
+def _splat_matmul(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
+                  num_cells: int) -> jax.Array:
+  """The "matmul" splat: f32[B, h, w, D], f32[B, h, w, C], i32[B, D, h, w] -> f32[B, cells, C]."""
+  batch, h, w, num_depths = depth_probs.shape
+  num_pixels = h * w
+  probs = jnp.moveaxis(depth_probs, -1, 1).reshape(batch, num_depths, num_pixels)  # [B, D, hw]
+  # Segment (cell, pixel) of the weight matrix, flattened.
+  segments = ids.reshape(batch, num_depths, num_pixels) * num_pixels + jnp.arange(num_pixels)
+
+  def weights_of(p, s):  # [D, hw], [D, hw] -> [cells + 1, hw]
+    flat = jax.ops.segment_sum(p.reshape(-1), s.reshape(-1),
+                               num_segments=(num_cells + 1) * num_pixels)
+    return flat.reshape(num_cells + 1, num_pixels)
+
+  weights = jax.vmap(weights_of)(probs, segments)  # [B, cells + 1, hw]
+  ctx = context.reshape(batch, num_pixels, context.shape[-1])  # [B, hw, C]
+  return jnp.einsum("bnp,bpc->bnc", weights, ctx)[:, :num_cells]  # [B, cells, C]
+
+
+def row_invariant_cells(ids: jax.Array, num_cells: int) -> tuple[jax.Array, jax.Array]:
+  """Whether each kept point's cell depends only on (image, depth bin, column).
+
+  Args:
+    ids: i32[B, D, h, w] from `bev_cell_ids`; `num_cells` (X_w Y_w) marks a discarded point.
+  Returns:
+    (bool[]: every point is discarded or in its column's cell, i32[B, D, w] the column's cell,
+    num_cells where no row of the column is kept).
+  """
+  column = jnp.max(jnp.where(ids != num_cells, ids, -1), axis=2)  # [B, D, w]
+  invariant = jnp.all((ids == num_cells) | (ids == column[:, :, None, :]))
+  return invariant, jnp.where(column >= 0, column, num_cells)
+
+
+def _splat_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
+                   num_cells: int) -> jax.Array:
+  """The "columns" splat (module docstring), "matmul" when the cells depend on the row."""
+  batch, _, w, num_depths = depth_probs.shape
+  channels = context.shape[-1]
+  invariant, column_ids = row_invariant_cells(ids, num_cells)
+
+  def by_columns(depth_probs, context, ids, column_ids):
+    weights = jnp.moveaxis(depth_probs, -1, 1) * (ids != num_cells)  # [B, D, h, w], 0 if dropped
+    columns = jnp.einsum("bdhw,bhwc->bwdc", weights, context)  # [B, w, D, C], rows summed
+    targets = jnp.moveaxis(column_ids, 1, 2).reshape(batch, w * num_depths)  # [B, w D]
+    pool = lambda f, s: jax.ops.segment_sum(f, s, num_segments=num_cells + 1)
+    return jax.vmap(pool)(columns.reshape(batch, w * num_depths, channels),
+                          targets)[:, :num_cells]  # [B, cells, C]
+
+  # Rematerialised: the branch not taken still adds its residuals (zeros) to the backward pass;
+  # the matmul splat's [B, cells + 1, h w] weights would cost 155 MB at the paper shape.
+  general = jax.checkpoint(lambda p, c, i, _: _splat_matmul(p, c, i, num_cells))
+  return jax.lax.cond(invariant, by_columns, general, depth_probs, context, ids, column_ids)
+
+
 def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
                image_hw: tuple[int, int], stride: int, lss_cfg, halo: int = 0) -> jax.Array:
   """BEV of the crop: sum over frustum points in a cell of depth_probs[d] * context.
@@ -211,19 +270,9 @@ def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_
                      halo=halo)  # [B, D, h, w]
 
   if lss_cfg.splat == "matmul":
-    num_pixels = h * w
-    probs = jnp.moveaxis(depth_probs, -1, 1).reshape(batch, num_depths, num_pixels)  # [B, D, hw]
-    # Segment (cell, pixel) of the weight matrix, flattened.
-    segments = ids.reshape(batch, num_depths, num_pixels) * num_pixels + jnp.arange(num_pixels)
-
-    def weights_of(p, s):  # [D, hw], [D, hw] -> [cells + 1, hw]
-      flat = jax.ops.segment_sum(p.reshape(-1), s.reshape(-1),
-                                 num_segments=(num_cells + 1) * num_pixels)
-      return flat.reshape(num_cells + 1, num_pixels)
-
-    weights = jax.vmap(weights_of)(probs, segments)  # [B, cells + 1, hw]
-    ctx = context.reshape(batch, num_pixels, channels)  # [B, hw, C]
-    bev = jnp.einsum("bnp,bpc->bnc", weights, ctx)[:, :num_cells]  # [B, cells, C]
+    bev = _splat_matmul(depth_probs, context, ids, num_cells)  # [B, cells, C]
+  elif lss_cfg.splat == "columns":
+    bev = _splat_columns(depth_probs, context, ids, num_cells)  # [B, cells, C]
   elif lss_cfg.splat == "segment_sum":
     lifted = lift(depth_probs, context).reshape(batch, -1, channels)  # [B, D h w, C]
     pool = lambda f, s: jax.ops.segment_sum(f, s, num_segments=num_cells + 1)

@@ -48,7 +48,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                       help="mesh size of the train rows; on CPU also the simulated device count")
   parser.add_argument("--only", nargs="+", choices=_SECTIONS, default=None, metavar="SECTION",
                       help=f"sections to run (default all): {' '.join(_SECTIONS)}")
-  parser.add_argument("--budget", type=float, default=2.0,
+  parser.add_argument("--budget", type=float, default=1.5,
                       help="timed seconds per row (at least 3 calls; 2 when one call is slower)")
   parser.add_argument("--kernel-config", default="paper", help="preset of the kernel shapes")
   parser.add_argument("--kernel-images", type=int, default=8,

@@ -92,12 +92,13 @@ def test_roofline_arithmetic():
 
 def test_targets_from_rows():
   rows = [{"kernel": "lift_splat", "variant": "matmul", "mode": "fwd+bwd", "median_s": 0.2,
-           "lifted_bytes": 1e9, "must_bytes": 1e7},
-          {"kernel": "lift_splat", "variant": "cumsum", "mode": "fwd+bwd", "median_s": 4.0},
+           "min_s": 0.2, "lifted_bytes": 1e9, "must_bytes": 1e7},
+          {"kernel": "lift_splat", "variant": "cumsum", "mode": "fwd+bwd", "median_s": 4.0,
+           "min_s": 2.0},
           {"kernel": "correlation", "variant": "slice", "where": "crop+halo", "mode": "fwd+bwd",
-           "median_s": 0.03},
+           "median_s": 0.03, "min_s": 0.03},
           {"kernel": "correlation", "variant": "banded", "where": "crop+halo", "mode": "fwd+bwd",
-           "median_s": 0.01}]
+           "median_s": 0.01, "min_s": 0.01}]
   results = {"machine": {"backend": "cpu"}, "config": "cpu", "kernels": rows,
              "limits": {"gemm": {"flop_per_s": 1e11}, "bandwidth": {"bytes_per_s": 1e10}},
              "defaults": {"lift_splat": {"configured": "matmul"},
@@ -105,13 +106,17 @@ def test_targets_from_rows():
              "memory": {"config": "paper", "batch": 16, "backend": "cpu", "peak_bytes": 81e9}}
   by_goal = {t["goal"]: t for t in benchmark.targets(results)}
   assert by_goal["<= 0.1"]["value"] == pytest.approx(0.05) and by_goal["<= 0.1"]["met"]
+  assert by_goal["<= 0.1"]["value_of_minima"] == pytest.approx(0.1)
   assert by_goal["<= 4"]["value"] == pytest.approx(2.0) and by_goal["<= 4"]["met"]
   assert by_goal["<= 2"]["value"] == pytest.approx(3.0) and not by_goal["<= 2"]["met"]
   assert not by_goal["<= 80 GB"]["met"]
   assert benchmark.fastest_variant(rows, "correlation", where="crop+halo") == "banded"
 
 
-def test_harness_runs_smoke(fast_compiles):
+def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
+  fake_tcmalloc = tmp_path / "libtcmalloc_minimal.so.4"  # only passed to the fake runner
+  fake_tcmalloc.write_bytes(b"")
+  monkeypatch.setattr(benchmark, "TCMALLOC_PATH", str(fake_tcmalloc))
   opts = benchmark.Options(
       config="smoke", batches=(2,), sections=("limits", "kernels", "stages", "inference", "train",
                                               "memory", "allocators"),
@@ -121,7 +126,7 @@ def test_harness_runs_smoke(fast_compiles):
 
   def fake_runner(config, batch, budget_s, preload):
     runner_calls.append((config, batch, preload))
-    return {"pairs_per_s": 1.0, "median_s": 1.0}
+    return {"median_s": 1.0 + len(runner_calls)}  # 2, 3, 4, 5 s
 
   logs = []
   results = benchmark.run_benchmark(opts, log=logs.append, allocator_runner=fake_runner)
@@ -150,14 +155,16 @@ def test_harness_runs_smoke(fast_compiles):
   assert train["finite"] and train["batch"] == 2 and train["pairs_per_s"] > 0
   assert train["flops"] > results["stages"][0]["flops"]  # fwd + bwd of 2 pairs > 1 fwd stage
   assert results["memory"]["peak_bytes"] > results["memory"]["state_bytes"] > 0
-  assert [c[2] for c in runner_calls][:1] == [""]  # default allocator first
-  assert results["allocators"]["default"]["pairs_per_s"] == 1.0
+  assert [c[2] for c in runner_calls] == ["", benchmark.TCMALLOC_PATH] * 2  # alternating
+  assert results["allocators"]["default"]["median_s"] == 3.0  # median of 2 s and 4 s
+  assert results["allocators"]["tcmalloc"]["pairs_per_s"] == pytest.approx(2 / 4.0)
   names = {t["name"] for t in results["targets"]}
   assert any("cumsum" in n for n in names) and any("peak memory" in n for n in names)
   table = benchmark.format_table(kernel_rows)
   assert all(f"lift_splat[{s}] fwd+bwd" in table for s in lss.SPLATS)
   section = benchmark.markdown_section(results)
-  assert "Limits: fp32 GEMM" in section and "allocator" in section and "| target |" in section
+  assert "Limits: fp32 GEMM" in section and "allocator" in section and "| target (" in section
+  assert "Allocator (train step" in section
 
 
 def test_unknown_section_is_an_error():

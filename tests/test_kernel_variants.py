@@ -1,7 +1,7 @@
 """The benchmark's kernel variants against the NumPy twins (bevodom_jax/reference/), under jax.jit.
 
-Lift-splat: "scatter_add" and "cumsum" (LSS QuickCumsum, with its custom backward) beside the
-existing "matmul" / "segment_sum". Correlation: "banded" (block Gram matmuls) beside "slice" /
+Lift-splat: "scatter_add", "cumsum" (LSS QuickCumsum, with its custom backward) and "columns"
+(rows summed per column on a level camera, else "matmul") beside "matmul" / "segment_sum". Correlation: "banded" (block Gram matmuls) beside "slice" /
 "roll", at small edge-case shapes and at the model's real shapes in the model's composed form.
 """
 
@@ -22,7 +22,7 @@ from experiments.configs import kitti as kitti_presets
 
 K_KITTI = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
 KITTI_HW = (376, 1241)
-NEW_SPLATS = ("scatter_add", "cumsum")
+NEW_SPLATS = ("scatter_add", "cumsum", "columns")
 
 # 16 x 16 grid of 0.8 m, an 8 x 8 crop reaching the far edge (a halo there leaves the grid).
 _SMALL = config_lib.LSSConfig(depth_min_m=1.3, depth_max_m=9.3, depth_step_m=1.0,
@@ -61,7 +61,31 @@ def _lift_splat(lss_cfg, image_hw, stride, halo):
 def test_splat_names_keep_the_existing_ones():
   assert lss.SPLATS[:2] == ("matmul", "segment_sum")
   assert set(NEW_SPLATS) <= set(lss.SPLATS)
-  assert config_lib.LSSConfig().splat == "matmul"
+  assert config_lib.LSSConfig().splat == "columns"  # the fastest (README "Benchmarks")
+
+
+def _pitched(cam_to_ego, radians):
+  """cam_to_ego followed by a pitch about ego y: ego x, y of a ray point then depend on the row."""
+  c, s = np.cos(radians), np.sin(radians)
+  pitch = np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1]])
+  return (pitch @ np.asarray(cam_to_ego, np.float64)).astype(np.float32)
+
+
+def test_row_invariance_detects_level_and_pitched_cameras():
+  K, cam_to_ego = _small_cameras()  # level (one with yaw and a height offset): invariant
+  fn = jax.jit(functools.partial(lss.bev_cell_ids, image_hw=_SMALL_HW, stride=_SMALL_STRIDE,
+                                 lss_cfg=_SMALL, halo=1))
+  num_cells = 10 * 10
+  ids = fn(K, cam_to_ego)
+  invariant, column_ids = lss.row_invariant_cells(ids, num_cells)
+  assert bool(invariant)
+  kept = np.asarray(ids) != num_cells
+  assert kept.any() and not kept.all()
+  # Every kept point sits in its column's cell.
+  np.testing.assert_array_equal(np.where(kept, np.asarray(column_ids)[:, :, None, :], num_cells),
+                                np.asarray(ids))
+  pitched = np.stack([_pitched(t, 0.1) for t in cam_to_ego])
+  assert not bool(lss.row_invariant_cells(fn(K, pitched), num_cells)[0])
 
 
 @pytest.mark.parametrize("halo", [0, 2])
@@ -110,10 +134,27 @@ def test_all_splats_realistic_shape_match_twin_and_each_other():
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4, err_msg=splat)
 
 
-@pytest.mark.parametrize("splat", NEW_SPLATS)
-def test_new_splats_gradients(splat):
+@pytest.mark.parametrize("halo", [0, 2])
+def test_columns_splat_on_a_pitched_camera_matches_twin(halo):
+  """Cells depend on the row: "columns" must take its "matmul" branch and stay exact."""
+  cfg = dataclasses.replace(_SMALL, splat="columns")
+  K, cam_to_ego = _small_cameras()
+  cam_to_ego = np.stack([_pitched(cam_to_ego[0], 0.13), _pitched(cam_to_ego[1], -0.08)])
+  probs, context = _inputs(9, 2, 4, 8, cfg.num_depth_bins, 3)
+  got = np.asarray(_lift_splat(cfg, _SMALL_HW, _SMALL_STRIDE, halo)(probs, context, K, cam_to_ego))
+  want, closest = ref_lss.lift_splat(probs, context, K, cam_to_ego, _SMALL_HW, _SMALL_STRIDE, cfg,
+                                     halo)
+  assert closest > 1e-4
+  assert np.count_nonzero(np.abs(want).sum(-1)) > 20
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+# Pitch 0.12: "columns" takes its checkpointed "matmul" branch.
+@pytest.mark.parametrize("splat,pitch", [(s, 0.0) for s in NEW_SPLATS] + [("columns", 0.12)])
+def test_new_splats_gradients(splat, pitch):
   cfg = dataclasses.replace(_SMALL, splat=splat, depth_step_m=2.0)  # D = 4
   K, cam_to_ego = _small_cameras()
+  cam_to_ego = np.stack([_pitched(t, pitch) for t in cam_to_ego])
   probs, context = _inputs(5, 2, 4, 8, 4, 2)
   fn = _lift_splat(cfg, _SMALL_HW, _SMALL_STRIDE, 1)
   check_grads(lambda p, c: fn(p, c, K, cam_to_ego), (probs, context), order=1, modes=("rev",),
