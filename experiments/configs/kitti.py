@@ -61,11 +61,15 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
   if name in ("cpu", "cpu-long"):
     cfg = _r(
         base, name=name,
-        data=_r(base.data, image_hw=(96, 320), synthetic_frames=0),
+        # The synthetic test drives reach 14.6 m/s: every 2nd frame keeps each eval step within
+        # the 7 x 7 correlation range (+-2.4 m) and the 0-3 m training band (KITTI: 09:2, 10:3).
+        data=_r(base.data, image_hw=(96, 320), synthetic_frames=0, rotation_min_deg=5.0,
+                eval_frame_step_overrides=("09:2", "10:2")),
         model=_cpu_model(m),
         train=_r(base.train, steps=2000 if name == "cpu" else 9000, batch_size=8,
                  learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000, warmup_steps=100,
-                 grad_clip_norm=1.0, checkpoint_every=500, log_every=50),
+                 grad_clip_norm=1.0, checkpoint_every=250, log_every=25,
+                 eval_every=250),
     )
     return cfg
   if name == "smoke":
@@ -77,7 +81,7 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
     return _r(
         base, name=name,
         data=_r(base.data, image_hw=(64, 192), train_sequences=("00",), test_sequences=("09",),
-                synthetic_frames=60, synthetic_root="runs/cache/synthetic-smoke",
+                synthetic_frames=200, synthetic_root="runs/cache/synthetic-smoke",
                 eval_frame_step_overrides=(), eval_frame_step=1, shuffle_buffer=64),
         model=mm,
         train=_r(base.train, steps=20, batch_size=4, learning_rate=1e-3, checkpoint_every=10,

@@ -1,0 +1,306 @@
+"""`python -m experiments.kitti`: BEV-ODOM on KITTI odometry, end to end.
+
+With no arguments: generates (or reuses) the synthetic KITTI-layout world, builds (or reuses) its
+TFRecord dataset, trains the `cpu` preset, evaluates on the test sequences (09, 10) beside the
+classical and mean-motion baselines and writes `<workdir>/eval/{metrics.json, report.md, ...}`.
+With `--kitti-root DIR` the same on real KITTI (train 00-08, test 09 and 10).
+
+  python -m experiments.kitti --config cpu-long --workdir runs/long
+  python -m experiments.kitti --kitti-root /data/kitti --config paper --set train.batch_size=64
+  python -m experiments.kitti --eval-only --checkpoint runs/long/checkpoints/9000 --workdir runs/e
+
+A second invocation with the same `--workdir` resumes from its newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import logging
+import os
+import sys
+from typing import Any, Sequence
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TF is only the input pipeline: no banners
+
+import bevodom_jax  # noqa: E402,F401  (sets XLA flags before JAX starts; see DESIGN.md)
+from bevodom_jax import config as config_lib  # noqa: E402
+from experiments.configs import kitti as presets
+
+
+class UsageError(Exception):
+  """A problem with the user's input: printed without a traceback, exit code 2."""
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+  p = argparse.ArgumentParser(prog="python -m experiments.kitti", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--config", default=presets.DEFAULT, choices=presets.PRESETS,
+                 help=f"preset (default {presets.DEFAULT!r}; see experiments/configs/kitti.py)")
+  p.add_argument("--kitti-root", default="",
+                 help="a KITTI odometry root (sequences/, poses/); default: the synthetic world")
+  p.add_argument("--workdir", default="",
+                 help="run folder (default: a fresh runs/<config>-<time>); reused = resumed")
+  p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                 help="config override, e.g. train.steps=100 or data.test_sequences=09,10 "
+                      "(repeatable; unknown keys fail)")
+  p.add_argument("--eval-only", action="store_true", help="skip training; evaluate --checkpoint")
+  p.add_argument("--checkpoint", default="",
+                 help="with --eval-only: a checkpoint step folder (<workdir>/checkpoints/<step>) "
+                      "or a params export folder")
+  p.add_argument("--no-baselines", action="store_true",
+                 help="skip the classical and mean-motion baselines")
+  p.add_argument("--coordinator-address", default="", help="multi-host: host:port of process 0")
+  p.add_argument("--num-processes", type=int, default=-1, help="multi-host: process count")
+  p.add_argument("--process-id", type=int, default=-1, help="multi-host: this process's index")
+  return p.parse_args(argv)
+
+
+def resolve_config(args: argparse.Namespace) -> config_lib.Config:
+  cfg = presets.get_config(args.config)
+  overrides = list(args.overrides)
+  if args.kitti_root:
+    overrides.append(f"data.kitti_root={args.kitti_root}")
+  if args.coordinator_address:
+    overrides.append(f"mesh.coordinator_address={args.coordinator_address}")
+  if args.num_processes >= 0:
+    overrides.append(f"mesh.num_processes={args.num_processes}")
+  if args.process_id >= 0:
+    overrides.append(f"mesh.process_id={args.process_id}")
+  if args.no_baselines:
+    overrides.append("eval.baselines=false")
+  try:
+    return config_lib.apply_overrides(cfg, overrides)
+  except ValueError as e:
+    raise UsageError(f"--set: {e}") from None
+
+
+def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
+  """Generates / checks the KITTI-layout root and builds the TFRecords; returns (cfg, root)."""
+  from data_prep import kitti as kitti_build
+  from data_prep import kitti_layout
+
+  sequences = list(dict.fromkeys(cfg.data.train_sequences + cfg.data.test_sequences))
+  if cfg.data.kitti_root:
+    root = os.path.abspath(cfg.data.kitti_root)
+    if not os.path.isdir(os.path.join(root, "sequences")):
+      raise UsageError(f"--kitti-root {root}: not a KITTI odometry layout (no sequences/ folder; "
+                       "expected sequences/NN/image_2/*.png, sequences/NN/calib.txt, poses/NN.txt)")
+    for name in cfg.data.test_sequences:
+      try:
+        seq = kitti_layout.load_sequence(root, name)
+      except kitti_layout.KittiFormatError as e:
+        raise UsageError(str(e)) from None
+      if seq.cam0_poses is None:
+        raise UsageError(f"test sequence {name}: {root}/poses/{name}.txt not found; evaluation "
+                         "needs ground-truth poses (KITTI has them for 00-10 only)")
+  else:
+    from data_prep import synthetic
+
+    root = os.path.abspath(cfg.data.synthetic_root)
+    if cfg.data.synthetic_frames or cfg.data.synthetic_seed:  # one cached world per parameter set
+      root += f"-f{cfg.data.synthetic_frames}-s{cfg.data.synthetic_seed}"
+    synthetic.generate(root, sequences, frames=cfg.data.synthetic_frames or None,
+                       seed=cfg.data.synthetic_seed)
+  tf_root = cfg.data.tfrecord_root or os.path.join(
+      os.path.dirname(root), os.path.basename(root) + "-tfrecords")
+  try:
+    kitti_build.build_dataset(root, tf_root, sequences)
+  except (kitti_layout.KittiFormatError, kitti_build.BuildError) as e:
+    raise UsageError(str(e)) from None
+  cfg = config_lib.replace(cfg, "data.tfrecord_root", os.path.abspath(tf_root))
+  return cfg, root
+
+
+def _local_mesh():
+  """A mesh of this process's own devices: evaluation runs on process 0 alone."""
+  import jax
+  import numpy as np
+  from jax.sharding import Mesh
+
+  from bevodom_jax import sharding as sharding_lib
+
+  return Mesh(np.array(jax.local_devices()), (sharding_lib.DATA_AXIS,))
+
+
+def to_local(state: Any, mesh) -> Any:
+  """A (replicated, possibly multi-process) train state -> host copy -> replicated on `mesh`."""
+  import jax
+  import numpy as np
+
+  from bevodom_jax import sharding as sharding_lib
+
+  with jax.transfer_guard("allow"):
+    host = jax.tree.map(lambda x: np.asarray(x.addressable_data(0)) if isinstance(
+        x, jax.Array) else x, state)
+    return sharding_lib.put_replicated(host, mesh)
+
+
+def make_predict_fn(cfg: config_lib.Config, state: Any):
+  """batch dict -> f[B, 3] (x, y, yaw) of T_{t+1<-t}, on this process's devices."""
+  import jax
+  import numpy as np
+
+  from bevodom_jax import sharding as sharding_lib
+  from bevodom_jax import train as train_lib
+
+  mesh = _local_mesh()
+  local_state = to_local(state, mesh)
+  step = train_lib.make_eval_step(cfg, mesh)
+  n_dev = mesh.size
+
+  def predict(batch: dict[str, np.ndarray]) -> np.ndarray:
+    host = train_lib.select_batch(batch, train_lib.EVAL_KEYS)
+    n = host["images"].shape[0]
+    pad = (-n) % n_dev  # the eval batch must split over the local devices
+    if pad:
+      host = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for k, v in host.items()}
+    with jax.transfer_guard("allow"):
+      pose, _ = step(local_state, sharding_lib.host_to_global(host, mesh, n + pad))
+      pose = jax.device_get(pose)
+    xy, cossin = pose["xy"][:n], pose["cossin"][:n]
+    return np.concatenate([xy, np.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
+
+  return predict
+
+
+def make_periodic_eval(cfg: config_lib.Config, max_batches: int = 25):
+  """eval_fn(state, step) for training: per-pair errors on the first batches of each test seq."""
+  import numpy as np
+
+  from bevodom_jax import input_pipeline
+
+  def eval_fn(state: Any, step: int) -> dict[str, float]:
+    predict = make_predict_fn(cfg, state)
+    out = {}
+    for seq in cfg.data.test_sequences:
+      data = input_pipeline.eval_dataset(
+          cfg.data.tfrecord_root, cfg.data, seq, batch_size=cfg.eval.batch_size,
+          frame_step=config_lib.eval_frame_step(cfg.data, seq))
+      t_err, yaw_err = [], []
+      for i, batch in enumerate(data):
+        if i >= max_batches:
+          break
+        keep = np.asarray(batch["mask"], bool)
+        pred, gt = predict(batch)[keep], np.asarray(batch["rel_3dof"])[keep]
+        t_err.append(np.linalg.norm(pred[:, :2] - gt[:, :2], axis=1))
+        dyaw = np.angle(np.exp(1j * (pred[:, 2] - gt[:, 2])))
+        yaw_err.append(np.degrees(np.abs(dyaw)))
+      out[f"{seq}/trans_err_m"] = float(np.mean(np.concatenate(t_err)))
+      out[f"{seq}/yaw_err_deg"] = float(np.mean(np.concatenate(yaw_err)))
+    return out
+
+  return eval_fn
+
+
+def load_state(cfg: config_lib.Config, checkpoint: str):
+  """The train state of `checkpoint`: a checkpoints folder (newest good step) or one step folder."""
+  from bevodom_jax import checkpoint as checkpoint_lib
+  from bevodom_jax import sharding as sharding_lib
+  from bevodom_jax import train as train_lib
+
+  checkpoint = os.path.abspath(checkpoint)
+  if not os.path.isdir(checkpoint):
+    raise UsageError(f"--checkpoint {checkpoint}: no such folder")
+  step = None
+  if os.path.basename(checkpoint).isdigit():
+    checkpoint, step = os.path.dirname(checkpoint), int(os.path.basename(checkpoint))
+  mesh = sharding_lib.make_mesh(cfg.mesh)
+  abstract = train_lib.abstract_train_state(cfg, mesh)
+  ckpt = checkpoint_lib.Checkpointer(checkpoint, save_every=1, keep=1 << 30)
+  try:
+    if step is None:
+      restored = ckpt.restore_latest(abstract, config_lib.to_dict(cfg))
+    else:
+      restored = ckpt.restore_step(step, abstract, config_lib.to_dict(cfg))
+  except (checkpoint_lib.CheckpointMismatchError, checkpoint_lib.CheckpointDamagedError) as e:
+    raise UsageError(f"--checkpoint: {e}") from None
+  finally:
+    ckpt.close()
+  if restored is None:
+    raise UsageError(f"--checkpoint {checkpoint}: holds no checkpoint")
+  return restored.state
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+  cfg = resolve_config(args)
+  workdir = args.workdir or os.path.join(
+      "runs", f"{cfg.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+  workdir = os.path.abspath(workdir)
+  saved = os.path.join(workdir, "config.json")
+  if os.path.exists(saved) and not args.eval_only:
+    with open(saved) as f:
+      previous = json.load(f)
+    current = config_lib.to_dict(cfg)
+    changed = [k for k in ("model", "loss") if previous.get(k) != current.get(k)]
+    if changed:
+      raise UsageError(f"{workdir} holds a run with a different {'/'.join(changed)} config "
+                       f"({saved}); use another --workdir or the same --config/--set")
+    print(f"resuming the run in {workdir}", file=sys.stderr)
+  if args.eval_only and not args.checkpoint:
+    raise UsageError("--eval-only needs --checkpoint PATH")
+  if args.checkpoint and not args.eval_only:
+    raise UsageError("--checkpoint is only used with --eval-only")
+
+  import jax
+
+  # Re-running or resuming a preset skips its (minutes-long on CPU) compilations.
+  jax.config.update("jax_compilation_cache_dir", os.path.abspath(os.path.join("runs", "cache",
+                                                                              "jax")))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+  from bevodom_jax import distributed
+
+  distributed.initialize(cfg.mesh)  # before any JAX computation
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+
+    if jax.process_index() == 0:  # one process writes the (shared) data folders
+      prepare_data(cfg)
+    multihost_utils.sync_global_devices("bevodom_jax: data ready")
+  cfg, kitti_root = prepare_data(cfg)  # after the barrier: only finds the data complete
+  from bevodom_jax import evaluation
+  from bevodom_jax import train as train_lib
+
+  if args.eval_only:
+    state = load_state(cfg, args.checkpoint)
+    summary: dict[str, Any] = {"checkpoint": os.path.abspath(args.checkpoint)}
+  else:
+    eval_fn = make_periodic_eval(cfg) if jax.process_count() == 1 else None
+    summary = train_lib.train_and_evaluate(cfg, workdir, eval_fn=eval_fn)
+    state = load_state(cfg, os.path.join(workdir, "checkpoints"))
+
+  metrics = {}
+  if jax.process_index() == 0:
+    metrics = evaluation.evaluate(cfg, make_predict_fn(cfg, state), cfg.data.tfrecord_root,
+                                  kitti_root, os.path.join(workdir, "eval"))
+  summary["eval"] = metrics
+  summary["workdir"] = workdir
+  return summary
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+  print(f"\nrun folder: {summary['workdir']}")
+  for seq, per_method in summary.get("eval", {}).items():
+    for method, blocks in per_method.items():
+      m = blocks["3dof"]
+      print(f"  seq {seq} {method:12s} 3-DoF RTE {m['rte_pct']:.2f} %  "
+            f"RRE {m['rre_deg_per_100m']:.2f} deg/100m  ATE(SE3) {m['ate_se3_mean_m']:.2f} m  "
+            f"D_scale {m['scale_drift']:.4f}")
+  print(f"report: {os.path.join(summary['workdir'], 'eval', 'report.md')}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+  args = parse_args(argv)
+  try:
+    summary = run(args)
+  except UsageError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  _print_summary(summary)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
