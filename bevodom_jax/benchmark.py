@@ -3,8 +3,8 @@
 Everything is timed the same way (`compile_aot`, `time_calls`):
   1. `jax.jit(fn).lower(*args).compile()`, lowering and compiling timed on their own;
      `cost_analysis()` (FLOPs, bytes accessed) and `memory_analysis()` (peak bytes) of the result;
-  2. warm-up calls, then timed calls, each ended with `jax.block_until_ready`, until a time budget is
-     spent (at least `min_iters`); median and p90 of the per-call wall time.
+  2. warm-up calls, then timed calls, each ended with `jax.block_until_ready`, until a time
+     budget is spent (at least `min_iters`); median and p90 of the per-call wall time.
 Calls run under `jax.transfer_guard("disallow")`: every input is put on the device first.
 
 The machine's limits are measured in the same process (`measure_gemm`, `measure_bandwidth`) and
@@ -288,7 +288,8 @@ def cameras(batch: int, image_hw: tuple[int, int], *, seed: int = 0) -> tuple[np
 
 
 def lift_splat_inputs(lss_cfg, image_hw, stride, num_images, channels, *, seed=0):
-  """(depth_probs f32[B, h, w, D] softmax of random logits, context f32[B, h, w, C], K, cam_to_ego)."""
+  """(depth_probs f32[B, h, w, D] (softmax of random logits), context f32[B, h, w, C], K,
+  cam_to_ego)."""
   h, w = geometry.feature_hw(image_hw, stride)
   rng = np.random.default_rng(seed)
   logits = rng.standard_normal((num_images, h, w, lss_cfg.num_depth_bins)).astype(np.float32)
@@ -569,7 +570,8 @@ def check_stage_composition(model, model_cfg, variables, images, K, cam_to_ego, 
       variables, images, K, cam_to_ego)
   want = {"bev": np.asarray(aux["bev"], np.float64).reshape(-1, *aux["bev"].shape[2:]),
           "corr": np.asarray(aux["corr"], np.float64),
-          "xy": np.asarray(pose["xy"], np.float64), "cossin": np.asarray(pose["cossin"], np.float64)}
+          "xy": np.asarray(pose["xy"], np.float64),
+          "cossin": np.asarray(pose["cossin"], np.float64)}
   report: dict[str, Any] = {}
   for impl in (None,) + tuple(correlation_lib.IMPLS):
     chain = run_stages(model_stages(model_cfg, tuple(images.shape[2:4]), corr_impl=impl),

@@ -1,8 +1,9 @@
 """The benchmark's kernel variants against the NumPy twins (bevodom_jax/reference/), under jax.jit.
 
 Lift-splat: "scatter_add", "cumsum" (LSS QuickCumsum, with its custom backward) and "columns"
-(rows summed per column on a level camera, else "matmul") beside "matmul" / "segment_sum". Correlation: "banded" (block Gram matmuls) beside "slice" /
-"roll", at small edge-case shapes and at the model's real shapes in the model's composed form.
+(rows summed per column on a level camera, else "matmul") beside "matmul" / "segment_sum".
+Correlation: "banded" (block Gram matmuls) beside "slice" / "roll", at small edge-case shapes and
+at the model's real shapes in the model's composed form.
 """
 
 import dataclasses
