@@ -20,6 +20,7 @@ composition is checked against the full model (`check_stage_composition`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -56,6 +57,8 @@ class CompiledFn:
   flops: float | None
   bytes_accessed: float | None
   memory: dict[str, int]
+  # With `taken_branch`: cost_analysis() FLOPs of the compiled program (all lax.cond branches).
+  flops_all_cond_branches: float | None = None
 
   def __call__(self, *args):
     return self.executable(*args)
@@ -101,11 +104,14 @@ def memory_numbers(compiled) -> dict[str, int]:
   return out
 
 
-def compile_aot(fn: Callable, *args, jitted: bool = False, **jit_kwargs) -> CompiledFn:
+def compile_aot(fn: Callable, *args, jitted: bool = False, taken_branch: bool = False,
+                **jit_kwargs) -> CompiledFn:
   """`jax.jit(fn, **jit_kwargs).lower(*args).compile()` with lowering and compile timed.
 
   `args` may be arrays or `jax.ShapeDtypeStruct`s (shape-only compile). `jitted=True`: `fn` is
-  already a `jax.jit` object (e.g. the train step with its shardings).
+  already a `jax.jit` object (e.g. the train step with its shardings). `taken_branch=True`: the
+  program's "columns" splat takes its fast branch on these inputs; count FLOPs of that branch
+  only (`columns_fast_branch_flops`).
   """
   wrapped = fn if jitted else jax.jit(fn, **jit_kwargs)
   start = time.perf_counter()
@@ -114,8 +120,50 @@ def compile_aot(fn: Callable, *args, jitted: bool = False, **jit_kwargs) -> Comp
   compiled = lowered.compile()
   compiled_at = time.perf_counter()
   flops, bytes_accessed = cost_numbers(compiled)
+  all_branches = None
+  if taken_branch:
+    all_branches, flops = flops, columns_fast_branch_flops(fn, *args, jitted=jitted, **jit_kwargs)
   return CompiledFn(compiled, lowered_at - start, compiled_at - lowered_at, flops, bytes_accessed,
-                    memory_numbers(compiled))
+                    memory_numbers(compiled), all_branches)
+
+
+@contextlib.contextmanager
+def _columns_splat_without_cond():
+  """Traces the "columns" splat as its fast branch alone (caches cleared around it)."""
+  original = lss._splat_columns
+
+  def fast_branch(depth_probs, context, ids, num_cells):
+    _, column_ids = lss.row_invariant_cells(ids, num_cells)
+    return lss._splat_by_columns(depth_probs, context, ids, column_ids, num_cells)
+
+  jax.clear_caches()  # no cached trace of `fn` may be reused, in either direction
+  lss._splat_columns = fast_branch
+  try:
+    yield
+  finally:
+    lss._splat_columns = original
+    jax.clear_caches()
+
+
+def columns_fast_branch_flops(fn: Callable, *args, jitted: bool = False,
+                              **jit_kwargs) -> float | None:
+  """FLOPs of `fn(*args)` with the "columns" splat's fast branch alone.
+
+  `cost_analysis()` adds up both branches of a `lax.cond`, so a program with the "columns" splat
+  would be charged the "matmul" branch's dense GEMM as well (144 % of the GEMM bound at the paper
+  shape). This lowers the program with the fast branch in place of the cond and takes the HLO
+  cost analysis of the lowering (within 1 % of the compiled one on the "matmul" splat).
+  """
+  with _columns_splat_without_cond():
+    wrapped = fn if jitted else jax.jit(fn, **jit_kwargs)
+    try:
+      cost = wrapped.lower(*args).cost_analysis()
+    except Exception:
+      return None
+  if isinstance(cost, (list, tuple)):
+    cost = cost[0] if cost else None
+  flops = (cost or {}).get("flops")
+  return float(flops) if flops is not None and flops >= 0 else None
 
 
 def time_calls(call: Callable[[], Any], *, budget_s: float = 2.0, min_iters: int = 3,
@@ -164,14 +212,17 @@ def timed_row(name: str, compiled: CompiledFn, fn: Callable, args: Sequence[Any]
          "flops": compiled.flops, "bytes_accessed": compiled.bytes_accessed,
          "must_bytes": must_bytes if must_bytes is not None else nbytes(args) + nbytes(out_shapes),
          "peak_bytes": compiled.memory.get("peak_bytes")}
+  if compiled.flops_all_cond_branches is not None:
+    row["flops_all_cond_branches"] = compiled.flops_all_cond_branches
   row.update(timing)
   return row
 
 
 def benchmark_fn(name: str, fn: Callable, args: Sequence[Any], *, budget_s: float,
-                 must_bytes: int | None = None, **jit_kwargs) -> dict[str, Any]:
+                 must_bytes: int | None = None, taken_branch: bool = False,
+                 **jit_kwargs) -> dict[str, Any]:
   """AOT-compiles `fn(*args)` (`jit_kwargs` to `jax.jit`), times it, returns one result row."""
-  compiled = compile_aot(fn, *args, **jit_kwargs)
+  compiled = compile_aot(fn, *args, taken_branch=taken_branch, **jit_kwargs)
   return timed_row(name, compiled, fn, args, budget_s=budget_s, must_bytes=must_bytes)
 
 
@@ -356,12 +407,17 @@ def bench_lift_splat(lss_cfg, image_hw, stride, *, num_images, channels, halo, b
   fns = {s: _lift_splat_fn(dataclasses.replace(lss_cfg, splat=s), image_hw, stride, halo)
          for s in lss.SPLATS}
   args = (probs, context, K, cam_to_ego)
+  ids = lss.bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg,
+                         halo=halo)
+  invariant, _ = lss.row_invariant_cells(ids, win_x * win_y)
   base = None
   rows = []
   for splat in ("segment_sum",) + tuple(s for s in lss.SPLATS if s != "segment_sum"):
     fn = fns[splat]
     both = fwd_bwd(fn, (0, 1))
-    compiled = {"fwd": compile_aot(fn, *args), "fwd+bwd": compile_aot(both, *args, cotangent)}
+    fast = splat == "columns" and bool(invariant)  # count the branch that runs
+    compiled = {"fwd": compile_aot(fn, *args, taken_branch=fast),
+                "fwd+bwd": compile_aot(both, *args, cotangent, taken_branch=fast)}
     outputs = jax.tree.map(lambda x: np.asarray(x, np.float64),
                            compiled["fwd+bwd"](*args, cotangent))
     if base is None:
@@ -373,6 +429,7 @@ def bench_lift_splat(lss_cfg, image_hw, stride, *, num_images, channels, halo, b
     common = {"kernel": "lift_splat", "variant": splat, "parity_ok": ok,
               "parity_twin": None if parity is None else parity.get(splat),
               "cross_check_rel_err": max(errors), "lifted_bytes": lifted_bytes,
+              "row_invariant_cells": bool(invariant),
               "shape": f"B={num_images} C={channels} D={lss_cfg.num_depth_bins} {h}x{w} -> "
                        f"{win_x}x{win_y} (grid {lss_cfg.grid_shape[0]}x{lss_cfg.grid_shape[1]},"
                        f" crop + halo {halo})"}
@@ -536,6 +593,18 @@ def model_inputs(data_cfg: config_lib.DataConfig, pairs: int, *, seed: int = 0):
   return images, K, cam_to_ego
 
 
+def columns_fast_path(model_cfg: config_lib.ModelConfig, image_hw, K, cam_to_ego) -> bool:
+  """Whether the model's lift-splat is "columns" and takes its fast branch for these cameras."""
+  lss_cfg = model_cfg.lss
+  if lss_cfg.splat != "columns":
+    return False
+  halo = model_cfg.correlation.max_shift if model_cfg.correlation.halo else 0
+  ids = lss.bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=model_cfg.encoder.output_stride,
+                         lss_cfg=lss_cfg, halo=halo)
+  _, _, win_x, win_y = lss._window(lss_cfg, halo)
+  return bool(lss.row_invariant_cells(ids, win_x * win_y)[0])
+
+
 def run_stages(stages, variables, images, K, cam_to_ego):
   """Runs the stage chain (each stage jitted on its own); returns {stage: (inputs, output)}."""
   batch = images.shape[0]
@@ -587,15 +656,17 @@ def check_stage_composition(model, model_cfg, variables, images, K, cam_to_ego, 
   return report
 
 
-def bench_stages(chain: dict, stages: dict, *, budget_s: float) -> list[dict]:
-  """Times each stage on the inputs the chain fed it."""
+def bench_stages(chain: dict, stages: dict, *, budget_s: float,
+                 taken_branch: bool = False) -> list[dict]:
+  """Times each stage on the inputs the chain fed it (`taken_branch`: see `compile_aot`)."""
   rows = []
   for name in ("backbone_fpn", "depth_heads", "lift_splat", "correlation", "decoder"):
     inputs, _ = chain[name]
     fn = stages[name]
     if inputs[0] is None:  # no variables: keep `None` out of the compiled signature
       inner = lambda *a, fn=fn: fn(None, *a)
-      rows.append(dict(benchmark_fn(f"stage {name}", inner, inputs[1:], budget_s=budget_s),
+      rows.append(dict(benchmark_fn(f"stage {name}", inner, inputs[1:], budget_s=budget_s,
+                                    taken_branch=taken_branch and name == "lift_splat"),
                        kernel="stage", variant=name))
     else:
       rows.append(dict(benchmark_fn(f"stage {name}", fn, inputs, budget_s=budget_s),
@@ -603,13 +674,14 @@ def bench_stages(chain: dict, stages: dict, *, budget_s: float) -> list[dict]:
   return rows
 
 
-def bench_inference(model, variables, data_cfg, pairs: int, *, budget_s: float) -> dict:
+def bench_inference(model, variables, data_cfg, pairs: int, *, budget_s: float,
+                    taken_branch: bool = False) -> dict:
   """`model.apply(train=False)` on `pairs` pairs; frames/s = pairs/s (online VO: each new frame
   makes one new pair with its predecessor; both BEVs are recomputed, nothing is cached)."""
   images, K, cam_to_ego = (jnp.asarray(x) for x in model_inputs(data_cfg, pairs))
   forward = lambda v, i, k, t: model.apply(v, i, k, t, train=False)[0]
   row = benchmark_fn(f"inference B={pairs}", forward, (variables, images, K, cam_to_ego),
-                     budget_s=budget_s)
+                     budget_s=budget_s, taken_branch=taken_branch)
   row.update(kernel="inference", pairs=pairs, frames_per_s=pairs / row["median_s"])
   return row
 
@@ -631,7 +703,7 @@ def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 
 
 
 def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float,
-                     form: str | None = None) -> dict:
+                     form: str | None = None, taken_branch: bool = False) -> dict:
   """One optimiser update per call (state donated and fed back); pairs/s = batch / median."""
   from bevodom_jax import sharding as sharding_lib
   from bevodom_jax import train as train_lib
@@ -642,7 +714,7 @@ def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_
   batch = train_batch(cfg, global_batch, mesh)
   rng = jax.device_put(dropout_rng, sharding_lib.replicated(mesh))
   step = train_lib.make_train_step(cfg, mesh, form)
-  compiled = compile_aot(step, state, batch, rng, jitted=True)
+  compiled = compile_aot(step, state, batch, rng, jitted=True, taken_branch=taken_branch)
   holder = {"state": state}
 
   def call():
@@ -660,6 +732,8 @@ def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_
          "must_bytes": 2 * nbytes(state) + nbytes(batch),
          "peak_bytes": compiled.memory.get("peak_bytes"), "memory": compiled.memory,
          "finite": finite}
+  if compiled.flops_all_cond_branches is not None:
+    row["flops_all_cond_branches"] = compiled.flops_all_cond_branches
   row.update(timing)
   row["pairs_per_s"] = global_batch / row["median_s"]
   return row
@@ -863,6 +937,9 @@ def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
                         "model_uses": where}}
     log(format_table(rows))
 
+  # Model inputs use the KITTI rig: the "columns" splat takes its fast branch (FLOPs counted so).
+  fast = columns_fast_path(cfg.model, cfg.data.image_hw, *cameras(2, cfg.data.image_hw, seed=1))
+  results["columns_fast_path"] = fast
   model = variables = None
   if any(s in opts.sections for s in ("stages", "inference")):
     from bevodom_jax import models
@@ -880,14 +957,15 @@ def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
     for impl, res in composition.items():
       log(f"  stages with correlation[{impl}] == full model: {res['ok']}")
     stage_rows = [place(row) for row in bench_stages(
-        chain, model_stages(cfg.model, cfg.data.image_hw), budget_s=opts.budget_s)]
+        chain, model_stages(cfg.model, cfg.data.image_hw), budget_s=opts.budget_s,
+        taken_branch=fast)]
     results["stages"] = stage_rows
     log(format_table(stage_rows))
 
   if "inference" in opts.sections:
     infer_batches = tuple(opts.inference_batches) or tuple(sorted({1, max(batches)}))
-    rows = [place(bench_inference(model, variables, cfg.data, b, budget_s=opts.budget_s))
-            for b in infer_batches]
+    rows = [place(bench_inference(model, variables, cfg.data, b, budget_s=opts.budget_s,
+                                  taken_branch=fast)) for b in infer_batches]
     results["inference"] = rows
     log(format_table(rows))
     for row in rows:
@@ -900,7 +978,8 @@ def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
     train_rows = []
     for b in (batches if "scaling" in opts.sections else batches[:1]):
       log(f"train step ({opts.config}, B = {b}, 1 device) ...")
-      train_rows.append(place(bench_train_step(cfg, one_device, b, budget_s=opts.budget_s)))
+      train_rows.append(place(bench_train_step(cfg, one_device, b, budget_s=opts.budget_s,
+                                               taken_branch=fast)))
       log(f"  {train_rows[-1]['pairs_per_s']:.2f} pairs/s, compile "
           f"{train_rows[-1]['compile_s']:.1f} s")
     results["train"] = train_rows
@@ -912,7 +991,8 @@ def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
         if batch % n == 0:
           mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=n))
           log(f"train step ({opts.config}, B = {batch}, {n} devices) ...")
-          device_rows.append(bench_train_step(cfg, mesh, batch, budget_s=opts.budget_s))
+          device_rows.append(bench_train_step(cfg, mesh, batch, budget_s=opts.budget_s,
+                                              taken_branch=fast))
           log(f"  {device_rows[-1]['pairs_per_s']:.2f} pairs/s")
         n *= 2
       results["device_scaling"] = device_rows

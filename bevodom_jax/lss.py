@@ -215,21 +215,24 @@ def row_invariant_cells(ids: jax.Array, num_cells: int) -> tuple[jax.Array, jax.
   return invariant, jnp.where(column >= 0, column, num_cells)
 
 
+def _splat_by_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
+                      column_ids: jax.Array, num_cells: int) -> jax.Array:
+  """The fast branch of "columns"; exact only when `row_invariant_cells(ids)` holds."""
+  batch, _, w, num_depths = depth_probs.shape
+  channels = context.shape[-1]
+  weights = jnp.moveaxis(depth_probs, -1, 1) * (ids != num_cells)  # [B, D, h, w], 0 if dropped
+  columns = jnp.einsum("bdhw,bhwc->bwdc", weights, context)  # [B, w, D, C], rows summed
+  targets = jnp.moveaxis(column_ids, 1, 2).reshape(batch, w * num_depths)  # [B, w D]
+  pool = lambda f, s: jax.ops.segment_sum(f, s, num_segments=num_cells + 1)
+  return jax.vmap(pool)(columns.reshape(batch, w * num_depths, channels),
+                        targets)[:, :num_cells]  # [B, cells, C]
+
+
 def _splat_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
                    num_cells: int) -> jax.Array:
   """The "columns" splat (module docstring), "matmul" when the cells depend on the row."""
-  batch, _, w, num_depths = depth_probs.shape
-  channels = context.shape[-1]
   invariant, column_ids = row_invariant_cells(ids, num_cells)
-
-  def by_columns(depth_probs, context, ids, column_ids):
-    weights = jnp.moveaxis(depth_probs, -1, 1) * (ids != num_cells)  # [B, D, h, w], 0 if dropped
-    columns = jnp.einsum("bdhw,bhwc->bwdc", weights, context)  # [B, w, D, C], rows summed
-    targets = jnp.moveaxis(column_ids, 1, 2).reshape(batch, w * num_depths)  # [B, w D]
-    pool = lambda f, s: jax.ops.segment_sum(f, s, num_segments=num_cells + 1)
-    return jax.vmap(pool)(columns.reshape(batch, w * num_depths, channels),
-                          targets)[:, :num_cells]  # [B, cells, C]
-
+  by_columns = lambda p, c, i, col: _splat_by_columns(p, c, i, col, num_cells)
   # Rematerialised: the branch not taken still adds its residuals (zeros) to the backward pass;
   # the matmul splat's [B, cells + 1, h w] weights would cost 155 MB at the paper shape.
   general = jax.checkpoint(lambda p, c, i, _: _splat_matmul(p, c, i, num_cells))

@@ -149,6 +149,11 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   assert [r["variant"] for r in results["stages"]] == ["backbone_fpn", "depth_heads",
                                                        "lift_splat", "correlation", "decoder"]
   assert results["stages"][0]["flops"] > 0
+  # The smoke preset's "columns" splat takes its fast branch on the KITTI rig; FLOPs count that
+  # branch, not both lax.cond branches.
+  assert results["columns_fast_path"]
+  for row in [r for r in kernel_rows if r["variant"] == "columns"] + results["stages"][2:3]:
+    assert 0 < row["flops"] < row["flops_all_cond_branches"], row["name"]
   (infer,) = results["inference"]
   assert infer["pairs"] == 1 and infer["frames_per_s"] > 0
   (train,) = results["train"]
