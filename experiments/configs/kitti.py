@@ -66,10 +66,11 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
         data=_r(base.data, image_hw=(96, 320), synthetic_frames=0, rotation_min_deg=5.0,
                 eval_frame_step_overrides=("09:2", "10:2")),
         model=_cpu_model(m),
-        train=_r(base.train, steps=2000 if name == "cpu" else 9000, batch_size=8,
+        # ~1 step/s at 8 pairs on the shared 2-core machine (0.6-1.3 s measured under load).
+        train=_r(base.train, steps=1200 if name == "cpu" else 9000, batch_size=8,
                  learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000, warmup_steps=100,
-                 grad_clip_norm=1.0, checkpoint_every=250, log_every=25,
-                 eval_every=250),
+                 grad_clip_norm=1.0, checkpoint_every=200, log_every=25,
+                 eval_every=400 if name == "cpu" else 1000),
     )
     return cfg
   if name == "smoke":
