@@ -101,8 +101,11 @@ def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
     root = os.path.abspath(cfg.data.synthetic_root)
     if cfg.data.synthetic_frames or cfg.data.synthetic_seed:  # one cached world per parameter set
       root += f"-f{cfg.data.synthetic_frames}-s{cfg.data.synthetic_seed}"
-    synthetic.generate(root, sequences, frames=cfg.data.synthetic_frames or None,
-                       seed=cfg.data.synthetic_seed)
+    try:
+      synthetic.generate(root, sequences, frames=cfg.data.synthetic_frames or None,
+                         seed=cfg.data.synthetic_seed)
+    except ValueError as e:  # unknown sequence name, a folder of other parameters, ...
+      raise UsageError(f"synthetic world {root}: {e}") from None
   tf_root = cfg.data.tfrecord_root or os.path.join(
       os.path.dirname(root), os.path.basename(root) + "-tfrecords")
   try:
