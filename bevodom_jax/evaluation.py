@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bevodom_jax import config as config_lib
+from bevodom_jax import geometry
 from bevodom_jax import metrics as metrics_lib
 from bevodom_jax import plots
 from bevodom_jax import trajectory_io
@@ -36,12 +37,8 @@ PredictFn = Callable[[dict[str, np.ndarray]], np.ndarray]
 def se2_to_se3(xyyaw: np.ndarray) -> np.ndarray:
   """f[..., 3] (x, y, yaw) -> f64[..., 4, 4] planar rigid transforms."""
   xyyaw = np.asarray(xyyaw, np.float64)
-  c, s = np.cos(xyyaw[..., 2]), np.sin(xyyaw[..., 2])
-  T = np.zeros(xyyaw.shape[:-1] + (4, 4))
-  T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s, s, c
-  T[..., 2, 2] = T[..., 3, 3] = 1.0
-  T[..., 0, 3], T[..., 1, 3] = xyyaw[..., 0], xyyaw[..., 1]
-  return T
+  return np.asarray(geometry.se3_from_3dof(xyyaw[..., 0], xyyaw[..., 1], xyyaw[..., 2]),
+                    np.float64)
 
 
 def predict_sequence(predict_fn: PredictFn, batches: Iterable[dict[str, np.ndarray]],
