@@ -21,27 +21,9 @@ from bevodom_jax.reference import correlation as ref_corr
 from bevodom_jax.reference import lss as ref_lss
 from experiments.configs import kitti as kitti_presets
 
-K_KITTI = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
-KITTI_HW = (376, 1241)
+from _lss_testlib import (K_KITTI, KITTI_HW, SMALL as _SMALL, SMALL_HW as _SMALL_HW,
+                          SMALL_STRIDE as _SMALL_STRIDE, small_cameras as _small_cameras)
 NEW_SPLATS = ("scatter_add", "cumsum", "columns")
-
-# 16 x 16 grid of 0.8 m, an 8 x 8 crop reaching the far edge (a halo there leaves the grid).
-_SMALL = config_lib.LSSConfig(depth_min_m=1.3, depth_max_m=9.3, depth_step_m=1.0,
-                              context_channels=3, grid_min_m=(-6.4, -6.4), cell_m=0.8,
-                              grid_shape=(16, 16), z_range_m=(-1.5, 1.0), crop_x0=8, crop_y0=4,
-                              crop_shape=(8, 8))
-_SMALL_HW, _SMALL_STRIDE = (32, 64), 8
-
-
-def _small_cameras():
-  K = geometry.resize_intrinsics(K_KITTI, KITTI_HW, _SMALL_HW)
-  K2 = K.copy()
-  K2[0, 0] *= 0.8
-  cam_to_ego2 = geometry.se3_from_3dof(0.3, -0.2, 0.25) @ geometry.CAM_TO_EGO.astype(np.float64)
-  cam_to_ego2[2, 3] = 0.1
-  return (np.stack([K, K2]).astype(np.float32),
-          np.stack([geometry.CAM_TO_EGO, cam_to_ego2]).astype(np.float32))
-
 
 def _inputs(seed, batch, h, w, depths, channels):
   rng = np.random.default_rng(seed)

@@ -14,8 +14,8 @@ from bevodom_jax import geometry, lss
 from bevodom_jax.reference import lss as ref
 from experiments.configs import kitti as kitti_presets
 
-K_KITTI = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
-KITTI_HW = (376, 1241)
+from _lss_testlib import (K_KITTI, KITTI_HW, SMALL as _SMALL, SMALL_HW as _SMALL_HW,
+                          SMALL_STRIDE as _SMALL_STRIDE, small_cameras as _small_cameras)
 
 # Dyadic grid: every border below is exact in float32.
 _POOL = dict(grid_min=(-4.0, -3.0), cell_size=0.5, grid_shape=(16, 12), z_range=(-1.0, 2.0))
@@ -109,25 +109,6 @@ def test_voxel_pool_bad_shapes():
 
 # ---------------------------------------------------------------------------------------------
 # lift_splat.
-
-# Small world: 16 x 16 grid of 0.8 m, crop 8 x 8 cells ahead; the crop reaches the grid's far edge,
-# so a halo there covers cells outside the full grid (they must stay 0).
-_SMALL = config_lib.LSSConfig(depth_min_m=1.3, depth_max_m=9.3, depth_step_m=1.0,
-                              context_channels=3, grid_min_m=(-6.4, -6.4), cell_m=0.8,
-                              grid_shape=(16, 16), z_range_m=(-1.5, 1.0), crop_x0=8, crop_y0=4,
-                              crop_shape=(8, 8))
-_SMALL_HW, _SMALL_STRIDE = (32, 64), 8
-
-
-def _small_cameras():
-  K = geometry.resize_intrinsics(K_KITTI, KITTI_HW, _SMALL_HW)
-  K2 = K.copy()
-  K2[0, 0] *= 0.8  # wider field of view
-  cam_to_ego2 = (geometry.se3_from_3dof(0.3, -0.2, 0.25) @ geometry.CAM_TO_EGO.astype(np.float64))
-  cam_to_ego2[2, 3] = 0.1
-  return (np.stack([K, K2]).astype(np.float32),
-          np.stack([geometry.CAM_TO_EGO, cam_to_ego2]).astype(np.float32))
-
 
 def _inputs(rng, batch, h, w, depths, channels):
   logits = rng.standard_normal((batch, h, w, depths)).astype(np.float32)
