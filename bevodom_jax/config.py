@@ -35,6 +35,9 @@ class DataConfig:
   # Training pairs: (i, j) with GT ego distance in [min, max] metres.
   pair_min_dist_m: float = 0.0
   pair_max_dist_m: float = 3.0
+  # "both": j before or after i (the authors' "_bi" lists); "forward": j after i only, the
+  # direction of the test pairs (CPU presets: the sign of the motion need not be learned first).
+  pair_direction: str = "both"
   # Probability of drawing j from the large-rotation list (REFERENCE.md §6: 0.5 DW KITTI, 0.7 v2).
   rotation_prob: float = 0.5
   # A pair is "large rotation" when its |yaw| lies in this band (degrees).
@@ -93,6 +96,12 @@ class LSSConfig:
   # fastest in README "Benchmarks"), "matmul" (fused, never forms C x D x h x w), "segment_sum",
   # "scatter_add", "cumsum" (LSS QuickCumsum, the PyTorch baseline).
   splat: str = "columns"
+  # Depth prior added to the depth logits (no depth labels: geometry only). "none": the paper.
+  # "ground": log N(ground depth, sigma) for pixels whose ray meets the ground plane z = ground_z_m
+  # inside the depth range, flat elsewhere; the net learns to move mass off it (DESIGN.md).
+  depth_prior: str = "none"
+  ground_z_m: float = -1.65  # ego z of the road (KITTI rig: camera 1.65 m above it)
+  depth_prior_sigma_m: float = 1.0
 
   @property
   def num_depth_bins(self) -> int:

@@ -124,6 +124,42 @@ def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, in
   return jnp.where(keep, local_x * win_y + local_y, win_x * win_y)  # [B, D, h, w]
 
 
+DEPTH_PRIORS = ("none", "ground")
+
+
+def ground_depth_prior(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int],
+                       stride: int, lss_cfg) -> jax.Array | None:
+  """Log-prior over the depth bins from the ground plane (`lss_cfg.depth_prior`), or None.
+
+  "ground": feature cell (i, j) whose centre ray meets the plane z_ego = ground_z_m at a z-depth
+  g inside [depth_min_m, depth_max_m] gets -0.5 ((bin_d - g) / depth_prior_sigma_m)^2; every other
+  cell (sky, above the horizon, ground beyond the range) gets 0 (flat). A flat road seen by a
+  camera of known height: inverse perspective mapping, used only as a starting point.
+
+  Returns:
+    f32[B, h, w, D] (constant w.r.t. the parameters) or None for "none".
+  """
+  if lss_cfg.depth_prior not in DEPTH_PRIORS:
+    raise ValueError(f"LSSConfig.depth_prior: expected one of {DEPTH_PRIORS}, got "
+                     f"{lss_cfg.depth_prior!r}")
+  if lss_cfg.depth_prior == "none":
+    return None
+  if lss_cfg.depth_prior_sigma_m <= 0:
+    raise ValueError(f"LSSConfig.depth_prior_sigma_m: expected > 0, got "
+                     f"{lss_cfg.depth_prior_sigma_m}")
+  K = jax.lax.stop_gradient(jnp.asarray(K, jnp.float32))
+  cam_to_ego = jax.lax.stop_gradient(jnp.asarray(cam_to_ego, jnp.float32))
+  bins = depth_bins(lss_cfg)  # [D]
+  unit = geometry.frustum(image_hw, stride, jnp.ones((1,), jnp.float32))[0]  # [h, w, 3], depth 1
+  ray = geometry.unproject(unit, K)  # [B, h, w, 3] camera point at z-depth 1
+  down = jnp.einsum("bj,bhwj->bhw", cam_to_ego[:, 2, :3], ray)  # ego z gained per metre of depth
+  height = lss_cfg.ground_z_m - cam_to_ego[:, 2, 3][:, None, None]  # [B, 1, 1], < 0 for a road
+  ground = height / jnp.where(down < 0, down, -1.0)  # z-depth where the ray meets the road
+  hit = (down < 0) & (ground >= lss_cfg.depth_min_m) & (ground <= lss_cfg.depth_max_m)
+  logp = -0.5 * jnp.square((bins - ground[..., None]) / lss_cfg.depth_prior_sigma_m)
+  return jnp.where(hit[..., None], logp, 0.0)  # [B, h, w, D]
+
+
 def lift(depth_probs: jax.Array, context: jax.Array) -> jax.Array:
   """Outer product f32[B, D, h, w, C] = depth_probs[b, h, w, d] * context[b, h, w, c]."""
   return jnp.einsum("bhwd,bhwc->bdhwc", depth_probs, context)  # [B, D, h, w, C]

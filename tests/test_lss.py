@@ -230,3 +230,49 @@ def test_lift_splat_bad_inputs():
     call(probs, context, K, cam_to_ego, lss_cfg=dataclasses.replace(_SMALL, crop_x0=10))
   with pytest.raises(ValueError, match=r"K f32\[B, 3, 3\]"):
     call(probs, context, K[0], cam_to_ego, lss_cfg=_SMALL)
+
+
+_GROUND = dataclasses.replace(_SMALL, depth_prior="ground", depth_prior_sigma_m=0.7,
+                              ground_z_m=-1.2)
+
+
+def test_ground_depth_prior_matches_twin():
+  K, cam_to_ego = _small_cameras()  # second camera: rotated, 0.1 m up, wider field of view
+  got = jax.jit(functools.partial(lss.ground_depth_prior, image_hw=_SMALL_HW, stride=_SMALL_STRIDE,
+                                  lss_cfg=_GROUND))(K, cam_to_ego)
+  assert got.shape == (2, 4, 8, _GROUND.num_depth_bins)
+  for b in range(2):
+    want = ref.ground_depth_prior(K[b], cam_to_ego[b], _SMALL_HW, _SMALL_STRIDE, _GROUND)
+    assert np.count_nonzero(want.any(-1)) >= 8  # some cells see the ground in range
+    assert not want[0].any()  # the top row looks above the horizon: flat
+    np.testing.assert_allclose(np.asarray(got[b]), want, rtol=1e-4, atol=1e-4)
+
+
+def test_ground_depth_prior_kitti_hand_value():
+  # Level KITTI camera 1.65 m above the road: row centre v meets it at z = 1.65 fy / (v - cy).
+  cfg = dataclasses.replace(kitti_presets.get_config("paper").model.lss, depth_prior="ground")
+  stride = 16
+  prior = np.asarray(lss.ground_depth_prior(K_KITTI[None].astype(np.float32),
+                                            geometry.CAM_TO_EGO[None], image_hw=KITTI_HW,
+                                            stride=stride, lss_cfg=cfg))[0]
+  bins = np.asarray(lss.depth_bins(cfg))
+  for i in range(prior.shape[0]):
+    v = stride * i + (stride - 1) / 2.0
+    ground = 1.65 * K_KITTI[1, 1] / (v - K_KITTI[1, 2]) if v > K_KITTI[1, 2] else np.inf
+    if cfg.depth_min_m <= ground <= cfg.depth_max_m:
+      assert bins[np.argmax(prior[i, 0])] == pytest.approx(ground, abs=cfg.depth_step_m / 2 + 1e-4)
+      np.testing.assert_allclose(prior[i, 5], -0.5 * (bins - ground) ** 2, rtol=1e-3, atol=1e-3)
+    else:
+      assert not prior[i].any(), f"row {i} (ground at {ground} m) must be flat"
+
+
+def test_depth_prior_none_and_bad_values():
+  K, cam_to_ego = _small_cameras()
+  kw = dict(image_hw=_SMALL_HW, stride=_SMALL_STRIDE)
+  assert lss.ground_depth_prior(K, cam_to_ego, lss_cfg=_SMALL, **kw) is None
+  with pytest.raises(ValueError, match="depth_prior: expected one of"):
+    lss.ground_depth_prior(K, cam_to_ego, lss_cfg=dataclasses.replace(_SMALL, depth_prior="road"),
+                           **kw)
+  with pytest.raises(ValueError, match="depth_prior_sigma_m"):
+    lss.ground_depth_prior(K, cam_to_ego, lss_cfg=dataclasses.replace(_GROUND,
+                                                                      depth_prior_sigma_m=0.0), **kw)

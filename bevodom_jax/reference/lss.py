@@ -72,3 +72,30 @@ def lift_splat(depth_probs, context, K, cam_to_ego, image_hw, stride, lss_cfg, h
           if 0 <= lx < win_x and 0 <= ly < win_y:
             out[b, lx, ly] += depth_probs[b, i, j, d] * context[b, i, j]
   return out, closest
+
+
+def ground_depth_prior(K, cam_to_ego, image_hw, stride, lss_cfg):
+  """f64[h, w, D] log-prior of one camera, cell by cell (LSSConfig.depth_prior == "ground").
+
+  The ray of cell (i, j) is followed from the camera centre (z-depth 0) to z-depth 1 in ego
+  coordinates; where its ego z falls, the depth at which it reaches `ground_z_m` is solved for.
+  """
+  h, w = ref_geometry.feature_hw(image_hw, stride)
+  bins = depth_bins(lss_cfg)
+  out = np.zeros((h, w, len(bins)))
+  for i in range(h):
+    for j in range(w):
+      u, v = stride * j + (stride - 1) / 2.0, stride * i + (stride - 1) / 2.0
+      start = ref_geometry.camera_to_ego_point(ref_geometry.unproject_point(u, v, 0.0, K),
+                                               cam_to_ego)
+      end = ref_geometry.camera_to_ego_point(ref_geometry.unproject_point(u, v, 1.0, K),
+                                             cam_to_ego)
+      fall = end[2] - start[2]  # ego z per metre of z-depth
+      if fall >= 0:
+        continue  # at or above the horizon: flat
+      ground = (lss_cfg.ground_z_m - start[2]) / fall
+      if not lss_cfg.depth_min_m <= ground <= lss_cfg.depth_max_m:
+        continue
+      for k, depth in enumerate(bins):
+        out[i, j, k] = -0.5 * ((depth - ground) / lss_cfg.depth_prior_sigma_m) ** 2
+  return out
