@@ -16,9 +16,9 @@ _ROW_BLOCK = 512
 
 
 def train_pair_candidates(ego_3dof: np.ndarray, *, min_dist: float, max_dist: float,
-                          rot_min_deg: float, rot_max_deg: float, max_gap: int | None = None
-                          ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-  """Candidate partners j of every frame i (both directions, j != i).
+                          rot_min_deg: float, rot_max_deg: float, max_gap: int | None = None,
+                          forward_only: bool = False) -> tuple[list[np.ndarray], list[np.ndarray]]:
+  """Candidate partners j of every frame i (both directions, j != i; j > i if `forward_only`).
 
   Args:
     ego_3dof: f64[N, 3] planar ego poses (x, y, yaw) of one sequence.
@@ -53,7 +53,7 @@ def train_pair_candidates(ego_3dof: np.ndarray, *, min_dist: float, max_dist: fl
     dyaw = np.abs((cols[..., 2] - rows[..., 2] + np.pi) % (2 * np.pi) - np.pi)  # [R, C]
     i_idx = np.arange(start, stop)[:, None]
     j_idx = np.arange(c0, c1)[None, :]
-    allowed = j_idx != i_idx
+    allowed = j_idx > i_idx if forward_only else j_idx != i_idx
     if max_gap is not None:
       allowed &= np.abs(j_idx - i_idx) <= max_gap
     within = allowed & (dist <= max_dist)

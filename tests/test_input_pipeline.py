@@ -122,17 +122,21 @@ def test_native_size_images_are_bit_exact(dataset):
                              rtol=0, atol=1e-6)
 
 
-def test_pair_candidates_match_data_prep_pairs(dataset):
+@pytest.mark.parametrize("direction", ["both", "forward"])
+def test_pair_candidates_match_data_prep_pairs(dataset, direction):
   pairs = pytest.importorskip("data_prep.pairs")
   _, out, _ = dataset
   info = spec.read_manifest(out)
-  data = dataclasses.replace(DATA, pair_min_dist_m=0.5)
+  data = dataclasses.replace(DATA, pair_min_dist_m=0.5, pair_direction=direction)
   for name in SEQS:
     p3 = info.sequence(name).ego_poses_3dof
     near, rot = ip.pair_candidates(p3, data)
     ref_near, ref_rot = pairs.train_pair_candidates(
         p3, min_dist=data.pair_min_dist_m, max_dist=data.pair_max_dist_m,
-        rot_min_deg=data.rotation_min_deg, rot_max_deg=data.rotation_max_deg)
+        rot_min_deg=data.rotation_min_deg, rot_max_deg=data.rotation_max_deg,
+        forward_only=direction == "forward")
+    if direction == "forward":
+      assert all((np.flatnonzero(r) > i).all() for i, r in enumerate(near))
     assert [list(np.flatnonzero(r)) for r in near] == [list(r) for r in ref_near]
     assert [list(np.flatnonzero(r)) for r in rot] == [list(r) for r in ref_rot]
     assert rot.any()  # the fixture has turns inside the yaw band
@@ -155,6 +159,10 @@ def test_pair_candidates_band_edges():
                                                   rot_max_deg=60.0)
   assert [np.flatnonzero(r).tolist() for r in near] == [r.tolist() for r in ref_near]
   assert [np.flatnonzero(r).tolist() for r in rot] == [r.tolist() for r in ref_rot]
+  forward, _ = ip.pair_candidates(p, dataclasses.replace(data, pair_direction="forward"))
+  assert [np.flatnonzero(r).tolist() for r in forward] == [[1, 2, 3], [2, 3], [3, 4], [4], []]
+  with pytest.raises(ValueError, match="data.pair_direction"):
+    ip.pair_candidates(p, dataclasses.replace(data, pair_direction="backward"))
 
 
 def test_pairs_respect_the_bands_and_the_rotation_rate(dataset):
