@@ -562,7 +562,9 @@ def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *
   def depth_heads(variables, features, K2, cam_to_ego2):
     logits, context = depth_net.apply(_variables_of(variables, "depth_net"), features, K2,
                                       cam_to_ego2, train=False)
-    return jax.nn.softmax(logits.astype(jnp.float32), axis=-1), context.astype(jnp.float32)
+    depth_probs = lss.depth_distribution(logits, K2, cam_to_ego2, image_hw=image_hw,
+                                         stride=enc.output_stride, lss_cfg=model_cfg.lss)
+    return depth_probs, context.astype(jnp.float32)
 
   def lift_splat(_, depth_probs, context, K2, cam_to_ego2):
     return lss.lift_splat(depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,

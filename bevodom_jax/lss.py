@@ -160,6 +160,16 @@ def ground_depth_prior(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[i
   return jnp.where(hit[..., None], logp, 0.0)  # [B, h, w, D]
 
 
+def depth_distribution(depth_logits: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
+                       image_hw: tuple[int, int], stride: int, lss_cfg) -> jax.Array:
+  """f32[B, h, w, D] softmax over the depth bins of the logits plus `ground_depth_prior`."""
+  depth_logits = depth_logits.astype(jnp.float32)
+  prior = ground_depth_prior(K, cam_to_ego, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg)
+  if prior is not None:
+    depth_logits = depth_logits + prior
+  return jax.nn.softmax(depth_logits, axis=-1)
+
+
 def lift(depth_probs: jax.Array, context: jax.Array) -> jax.Array:
   """Outer product f32[B, D, h, w, C] = depth_probs[b, h, w, d] * context[b, h, w, c]."""
   return jnp.einsum("bhwd,bhwc->bdhwc", depth_probs, context)  # [B, D, h, w, C]

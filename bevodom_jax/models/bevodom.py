@@ -82,12 +82,8 @@ class BEVOdom(nn.Module):
         enc.num_depth_blocks, enc.use_aspp, enc.aspp_dropout, enc.dcn, enc.dcn_groups,
         enc.use_camera_se, dtype=dtype, bn_axis_name=bn_axis, name="depth_net")
     depth_logits, context = depth_net(features, K2, cam_to_ego2, train=train)
-    depth_logits = depth_logits.astype(jnp.float32)
-    prior = lss.ground_depth_prior(K2, cam_to_ego2, image_hw=image_hw, stride=enc.output_stride,
-                                   lss_cfg=cfg.lss)
-    if prior is not None:
-      depth_logits = depth_logits + prior
-    depth_probs = jax.nn.softmax(depth_logits, axis=-1)  # [2B, h, w, D]
+    depth_probs = lss.depth_distribution(depth_logits, K2, cam_to_ego2, image_hw=image_hw,
+                                         stride=enc.output_stride, lss_cfg=cfg.lss)  # [2B,h,w,D]
     context = context.astype(jnp.float32)  # [2B, h, w, C]
     feature_hw = (math.ceil(height / enc.output_stride), math.ceil(width / enc.output_stride))
     if depth_probs.shape[1:3] != feature_hw:
