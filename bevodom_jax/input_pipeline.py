@@ -120,7 +120,8 @@ PAIR_DIRECTIONS = ("both", "forward")
 def pair_candidates(poses_3dof: np.ndarray, data_cfg: DataConfig) -> tuple[np.ndarray, np.ndarray]:
   """Candidate partners among frames `f64[n, 3]` (x, y, yaw): `near, rot bool[n, n]` (row i).
 
-  near: j != i (j > i for `pair_direction="forward"`) with planar distance in [pair_min_dist_m, pair_max_dist_m];
+  near: j != i (j > i for `pair_direction="forward"`) with planar distance in
+  [pair_min_dist_m, pair_max_dist_m];
   rot: j != i within pair_max_dist_m (min ignored) and |wrap(yaw_j - yaw_i)| in
   [rotation_min_deg, rotation_max_deg]. Same rule as `data_prep.pairs.train_pair_candidates`.
   """

@@ -28,6 +28,10 @@ TEST_OVERRIDES = (
     "model.decoder.conv_channels=4",
     "model.decoder.conv_strides=2",
     "model.decoder.mlp_width=16",
+    # The ground depth prior makes 2-process and 1-process runs differ by 1e-5..4e-4 relative
+    # after 2 steps, 20x the row-permutation noise the multi-host test allows (DESIGN.md,
+    # "Training at scale"); these tests check the distribution machinery, so they run without it.
+    "model.lss.depth_prior=none",
 )
 
 # KITTI 00 P2 intrinsics resized from 1241 x 376 to 192 x 64 (DESIGN.md pixel convention).

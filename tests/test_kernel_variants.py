@@ -97,7 +97,7 @@ def test_new_splats_all_points_outside(splat):
 
 
 def test_all_splats_realistic_shape_match_twin_and_each_other():
-  """The CPU preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 32), C = 16, crop + halo 3."""
+  """The CPU preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 40), C = 16, crop + halo 3."""
   preset = kitti_presets.get_config("cpu")
   cfg = preset.model.lss
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
@@ -106,7 +106,7 @@ def test_all_splats_realistic_shape_match_twin_and_each_other():
   K2[0, 2] += 3.3
   K = np.stack([K, K2]).astype(np.float32)
   cam_to_ego = np.stack([geometry.CAM_TO_EGO] * 2).astype(np.float32)
-  probs, context = _inputs(4, 2, 12, 40, 32, 16)
+  probs, context = _inputs(4, 2, 12, 40, cfg.num_depth_bins, 16)
   want, closest = ref_lss.lift_splat(probs, context, K, cam_to_ego, image_hw, stride, cfg, 3)
   assert closest > 1e-4
   for splat in lss.SPLATS:
@@ -150,7 +150,7 @@ def test_cumsum_custom_backward_equals_segment_sum_gradient():
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
   K = np.stack([geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)] * 2).astype(np.float32)
   cam_to_ego = np.stack([geometry.CAM_TO_EGO] * 2).astype(np.float32)
-  probs, context = _inputs(6, 2, 12, 40, 32, 8)
+  probs, context = _inputs(6, 2, 12, 40, preset.model.lss.num_depth_bins, 8)
   g = np.random.default_rng(7).standard_normal((2, 38, 70, 8)).astype(np.float32)
   grads = {}
   for splat in ("segment_sum", "cumsum"):
@@ -275,7 +275,7 @@ def test_lift_splat_then_every_correlation_form():
   K = np.stack([geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)] * 4).astype(np.float32)
   K[1::2, 0, 2] += 2.0  # frame t+1 sees the scene from another principal point
   cam_to_ego = np.stack([geometry.CAM_TO_EGO] * 4).astype(np.float32)
-  probs, context = _inputs(8, 4, 12, 40, 32, 8)
+  probs, context = _inputs(8, 4, 12, 40, cfg.num_depth_bins, 8)
   bev_want, _ = ref_lss.lift_splat(probs, context, K, cam_to_ego, image_hw, stride, cfg, 3)
   want = ref_corr.halo_correlation(bev_want[0::2], bev_want[1::2], 3) / 8
   for impl in correlation.IMPLS:

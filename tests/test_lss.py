@@ -142,18 +142,18 @@ def test_lift_splat_small_matches_twin(splat, halo):
 
 
 def test_lift_splat_realistic_matmul_equals_segment_sum_equals_twin():
-  """The CPU preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 32), C = 16, crop 32 x 64 + halo 3."""
+  """The CPU preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 40), C = 16, crop 32 x 64 + halo 3."""
   preset = kitti_presets.get_config("cpu")
   cfg = preset.model.lss
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
-  assert (image_hw, stride, cfg.num_depth_bins, cfg.crop_shape) == ((96, 320), 8, 32, (32, 64))
+  assert (image_hw, stride, cfg.num_depth_bins, cfg.crop_shape) == ((96, 320), 8, 40, (32, 64))
   K = geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)
   K2 = K.copy()
   K2[0, 2] += 3.3  # a second camera with another principal point
   K = np.stack([K, K2]).astype(np.float32)
   cam_to_ego = np.stack([geometry.CAM_TO_EGO] * 2)
   rng = np.random.default_rng(3)
-  probs, context = _inputs(rng, 2, 12, 40, 32, 16)
+  probs, context = _inputs(rng, 2, 12, 40, 40, 16)
   outs = {}
   for splat in ("matmul", "segment_sum"):
     fn = _lift_splat_jit(dataclasses.replace(cfg, splat=splat), image_hw, stride, 3)

@@ -38,7 +38,10 @@ def _cpu_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
       m,
       encoder=_r(m.encoder, backbone="resnet18", base_width=16, fpn_channels=32, output_stride=8,
                  depth_net_channels=64, num_depth_blocks=1, use_aspp=False, dcn="grouped"),
-      lss=_r(m.lss, depth_min_m=2.0, depth_max_m=34.0, depth_step_m=1.0, context_channels=32),
+      # 0.8 m bins = one BEV cell (1 m bins left every 5th BEV row empty); ground depth prior:
+      # from scratch the depth softmax starts flat (DESIGN.md, "Learning on CPU").
+      lss=_r(m.lss, depth_min_m=2.0, depth_max_m=34.0, depth_step_m=0.8, context_channels=32,
+             depth_prior="ground"),
       decoder=_r(m.decoder, conv_channels=(32, 16, 8), mlp_width=256, head_width=64),
   )
 
@@ -63,11 +66,12 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
         base, name=name,
         # The synthetic test drives reach 14.6 m/s: every 2nd frame keeps each eval step within
         # the 7 x 7 correlation range (+-2.4 m) and the 0-3 m training band (KITTI: 09:2, 10:3).
+        # Forward pairs only (the test direction): the sign of the motion need not be learned.
         data=_r(base.data, image_hw=(96, 320), synthetic_frames=0, rotation_min_deg=5.0,
-                eval_frame_step_overrides=("09:2", "10:2")),
+                eval_frame_step_overrides=("09:2", "10:2"), pair_direction="forward"),
         model=_cpu_model(m),
         # ~1 step/s at 8 pairs on the shared 2-core machine (0.6-1.3 s measured under load).
-        train=_r(base.train, steps=1200 if name == "cpu" else 9000, batch_size=8,
+        train=_r(base.train, steps=1000 if name == "cpu" else 4800, batch_size=8,
                  learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000, warmup_steps=100,
                  grad_clip_norm=1.0, checkpoint_every=200, log_every=25,
                  eval_every=400 if name == "cpu" else 1000),
