@@ -122,17 +122,17 @@ def pair_candidates(poses_3dof: np.ndarray, data_cfg: DataConfig) -> tuple[np.nd
 
   near: j != i (j > i for `pair_direction="forward"`) with planar distance in
   [pair_min_dist_m, pair_max_dist_m];
-  rot: j != i within pair_max_dist_m (min ignored) and |wrap(yaw_j - yaw_i)| in
+  rot: the same partners within pair_max_dist_m (min ignored) with |wrap(yaw_j - yaw_i)| in
   [rotation_min_deg, rotation_max_deg]. Same rule as `data_prep.pairs.train_pair_candidates`.
   """
   p = np.asarray(poses_3dof, np.float64)
   dist = np.hypot(p[None, :, 0] - p[:, None, 0], p[None, :, 1] - p[:, None, 1])  # [i, j]
-  within = dist <= data_cfg.pair_max_dist_m
   if data_cfg.pair_direction not in PAIR_DIRECTIONS:
     raise ValueError(f"data.pair_direction: expected one of {PAIR_DIRECTIONS}, got "
                      f"{data_cfg.pair_direction!r}")
-  within &= np.triu(np.ones_like(within), 1) if data_cfg.pair_direction == "forward" else ~np.eye(
-      len(p), dtype=bool)
+  i, j = np.arange(len(p))[:, None], np.arange(len(p))[None, :]
+  allowed = j > i if data_cfg.pair_direction == "forward" else j != i
+  within = allowed & (dist <= data_cfg.pair_max_dist_m)
   near = within & (dist >= data_cfg.pair_min_dist_m)
   dyaw = np.abs((p[None, :, 2] - p[:, None, 2] + np.pi) % (2 * np.pi) - np.pi)  # [i, j] rad
   rot = within & (dyaw >= np.deg2rad(data_cfg.rotation_min_deg)) & (

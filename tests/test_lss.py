@@ -153,7 +153,7 @@ def test_lift_splat_realistic_matmul_equals_segment_sum_equals_twin():
   K = np.stack([K, K2]).astype(np.float32)
   cam_to_ego = np.stack([geometry.CAM_TO_EGO] * 2)
   rng = np.random.default_rng(3)
-  probs, context = _inputs(rng, 2, 12, 40, 40, 16)
+  probs, context = _inputs(rng, 2, 12, 40, cfg.num_depth_bins, 16)
   outs = {}
   for splat in ("matmul", "segment_sum"):
     fn = _lift_splat_jit(dataclasses.replace(cfg, splat=splat), image_hw, stride, 3)
