@@ -35,7 +35,7 @@ import numpy as np
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
-from bevodom_jax import geometry, lss
+from bevodom_jax import geometry, lss, poses
 
 TCMALLOC_PATH = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
 K_KITTI = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
@@ -334,7 +334,7 @@ def cameras(batch: int, image_hw: tuple[int, int], *, seed: int = 0) -> tuple[np
   K = np.repeat(geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)[None], batch, 0)
   K[:, 0, 2] += 0.37 + rng.uniform(-2.0, 2.0, batch)  # off the 0.8 m borders (DESIGN.md, BEV)
   K[:, 1, 2] += rng.uniform(-2.0, 2.0, batch)
-  cam_to_ego = np.repeat(np.asarray(geometry.CAM_TO_EGO, np.float32)[None], batch, 0)
+  cam_to_ego = np.repeat(np.asarray(poses.CAM_TO_EGO, np.float32)[None], batch, 0)
   return K.astype(np.float32), cam_to_ego
 
 

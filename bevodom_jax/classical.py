@@ -24,6 +24,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from bevodom_jax import poses as poses_lib
+
 
 @dataclasses.dataclass(frozen=True)
 class ClassicalVOParams:
@@ -203,6 +205,4 @@ def apply_first_10m_scale(rel_est: Any, rel_gt: Any, metres: float = 10.0
 
 def camera_rel_to_ego(rel_cam: Any, cam_to_ego: Any) -> np.ndarray:
   """Camera-frame relative poses -> ego frame, `C T C^-1` (camera at the ego origin, DESIGN.md)."""
-  rel_cam = np.asarray(rel_cam, dtype=np.float64)
-  conj = np.asarray(cam_to_ego, dtype=np.float64)
-  return conj @ rel_cam @ np.linalg.inv(conj)
+  return poses_lib.cam_to_ego_frame(rel_cam, cam_to_ego)

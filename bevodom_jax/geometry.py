@@ -1,11 +1,13 @@
-"""Camera and BEV geometry: intrinsics, frustum rays, camera -> ego points, BEV cells, SE(2)/SE(3).
+"""Camera and BEV geometry: intrinsics, frustum rays, camera -> ego points, BEV cells.
 
 Pure functions; no Flax, no state. Conventions (DESIGN.md): camera x right, y down, z forward; ego /
 BEV x forward, y left, z up, yaw CCW about z; pixel (u, v) has its centre at integer coordinates.
+Pose and frame math (CAM_TO_EGO, yaw, SE(2)/SE(3), relative motion) lives in `bevodom_jax.poses`;
+its SE(2)/SE(3) helpers are re-exported here under their old names.
 
-jnp inputs give float32 jnp outputs. The intrinsics and SE(2)/SE(3) helpers also accept NumPy
-arrays (host-side data preparation) and then return NumPy arrays at the input's precision (float64
-stays float64, anything else becomes float32).
+jnp inputs give float32 jnp outputs. The intrinsics helpers also accept NumPy arrays (host-side
+data preparation) and then return NumPy arrays at the input's precision (float64 stays float64,
+anything else becomes float32).
 
 Small 3x3 / 4x4 transforms are applied with `precision=HIGHEST`: on GPUs the default float32 matmul
 may use TF32 (10-bit mantissa), which would move points across BEV cell borders.
@@ -13,36 +15,25 @@ may use TF32 (10-bit mantissa), which would move points across BEV cell borders.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-# Maps KITTI camera points (x right, y down, z forward) into the ego frame (x forward, y left, z up):
-# x_ego = z_cam, y_ego = -x_cam, z_ego = -y_cam; zero translation (origin at the camera centre).
-CAM_TO_EGO = np.array([[0.0, 0.0, 1.0, 0.0],
-                       [-1.0, 0.0, 0.0, 0.0],
-                       [0.0, -1.0, 0.0, 0.0],
-                       [0.0, 0.0, 0.0, 1.0]], dtype=np.float32)
+from bevodom_jax import poses as _poses
+from bevodom_jax.poses import _xp_cast  # the shared NumPy / jnp dispatch
+# Re-exported under their old names (tests and callers use `geometry.se3_from_3dof` etc.).
+from bevodom_jax.poses import (cossin_to_yaw, relative_pose, se2_matrix, se3_from_3dof,  # noqa: F401
+                               se3_inverse, se3_to_3dof, yaw_from_matrix, yaw_to_cossin)
+from bevodom_jax.poses import wrap_yaw as yaw_wrap  # noqa: F401  ([-pi, pi))
+
+# `poses.CAM_TO_EGO` as float32 (the model's dtype): maps KITTI camera points (x right, y down,
+# z forward) into the ego frame (x forward, y left, z up).
+CAM_TO_EGO = _poses.CAM_TO_EGO.astype(np.float32)
 CAM_TO_EGO.setflags(write=False)
 
 _HIGHEST = jax.lax.Precision.HIGHEST
-
-
-def _is_numpy(*arrays: Any) -> bool:
-  """True when every argument is host data (NumPy array/scalar or Python number), none a jax.Array."""
-  return all(isinstance(a, (np.ndarray, np.generic, int, float)) for a in arrays)
-
-
-def _xp_cast(*arrays: Any):
-  """(module, arrays cast) for the NumPy path (float64 kept) or the jnp path (float32)."""
-  if _is_numpy(*arrays):
-    dtype = np.result_type(*[np.asarray(a).dtype for a in arrays], np.float32)
-    dtype = np.float64 if dtype == np.float64 else np.float32
-    return np, [np.asarray(a, dtype) for a in arrays]
-  return jnp, [jnp.asarray(a, jnp.float32) for a in arrays]
 
 
 def _check_trailing(name: str, x: Any, shape: tuple[int, ...]) -> None:
@@ -226,89 +217,3 @@ def bev_cell_index(xy: jax.Array, grid_min: tuple[float, float], cell: float,
   ix = jnp.clip(x_cells, -big, big).astype(jnp.int32)
   iy = jnp.clip(y_cells, -big, big).astype(jnp.int32)
   return ix, iy, valid  # NaN compares False, so NaN points are invalid
-
-
-# ---------------------------------------------------------------------------------------------
-# SE(2) / SE(3).
-
-
-def se2_matrix(x: Any, y: Any, yaw: Any):
-  """f32[..., 3, 3] = [[cos, -sin, x], [sin, cos, y], [0, 0, 1]] (broadcasting x, y, yaw)."""
-  xp, (x, y, yaw) = _xp_cast(x, y, yaw)
-  x, y, yaw = xp.broadcast_arrays(x, y, yaw)
-  c, s = xp.cos(yaw), xp.sin(yaw)
-  zero, one = xp.zeros_like(x), xp.ones_like(x)
-  rows = [xp.stack([c, -s, x], -1), xp.stack([s, c, y], -1), xp.stack([zero, zero, one], -1)]
-  return xp.stack(rows, -2)
-
-
-def se3_from_3dof(x: Any, y: Any, yaw: Any):
-  """f32[..., 4, 4]: rotation yaw about z, translation (x, y, 0)."""
-  xp, (x, y, yaw) = _xp_cast(x, y, yaw)
-  x, y, yaw = xp.broadcast_arrays(x, y, yaw)
-  c, s = xp.cos(yaw), xp.sin(yaw)
-  zero, one = xp.zeros_like(x), xp.ones_like(x)
-  rows = [xp.stack([c, -s, zero, x], -1), xp.stack([s, c, zero, y], -1),
-          xp.stack([zero, zero, one, zero], -1), xp.stack([zero, zero, zero, one], -1)]
-  return xp.stack(rows, -2)
-
-
-def yaw_from_matrix(T: Any):
-  """Yaw f32[...] of an SE(2) [..., 3, 3] or SE(3) [..., 4, 4] (or rotation) matrix.
-
-  atan2(R[1, 0], R[0, 0]): the ZYX-Euler yaw, in (-pi, pi].
-  """
-  xp, (T,) = _xp_cast(T)
-  return xp.arctan2(T[..., 1, 0], T[..., 0, 0])
-
-
-def se3_to_3dof(T: Any):
-  """f32[..., 3] (x, y, yaw) of T [..., 4, 4] projected to the ground plane (roll, pitch, z dropped)."""
-  xp, (T,) = _xp_cast(T)
-  _check_trailing("se3_to_3dof", T, (4, 4))
-  return xp.stack([T[..., 0, 3], T[..., 1, 3], xp.arctan2(T[..., 1, 0], T[..., 0, 0])], -1)
-
-
-def yaw_to_cossin(yaw: Any):
-  """f32[..., 2] = (cos yaw, sin yaw)."""
-  xp, (yaw,) = _xp_cast(yaw)
-  return xp.stack([xp.cos(yaw), xp.sin(yaw)], -1)
-
-
-def cossin_to_yaw(cossin: Any):
-  """Yaw f32[...] = atan2(sin, cos) of f32[..., 2] (need not be unit length)."""
-  xp, (cossin,) = _xp_cast(cossin)
-  return xp.arctan2(cossin[..., 1], cossin[..., 0])
-
-
-def se3_inverse(T: Any):
-  """Rigid inverse [R^T, -R^T t] of homogeneous T [..., n, n] (n = 4 for SE(3), 3 for SE(2))."""
-  xp, (T,) = _xp_cast(T)
-  n = T.shape[-1]
-  if T.ndim < 2 or T.shape[-2] != n or n not in (3, 4):
-    raise ValueError(f"geometry.se3_inverse: expected [..., 4, 4] or [..., 3, 3], got {T.shape}")
-  rot_t = xp.swapaxes(T[..., : n - 1, : n - 1], -1, -2)
-  trans = T[..., : n - 1, n - 1:]
-  if xp is np:
-    new_trans = -np.matmul(rot_t, trans)
-  else:
-    new_trans = -jnp.matmul(rot_t, trans, precision=_HIGHEST)
-  top = xp.concatenate([rot_t, new_trans], -1)
-  bottom = xp.broadcast_to(xp.eye(n, dtype=T.dtype)[n - 1:], T.shape[:-2] + (1, n))
-  return xp.concatenate([top, bottom], -2)
-
-
-def relative_pose(E_t: Any, E_t1: Any):
-  """T_{t+1<-t} = inv(E_{t+1}) @ E_t: maps points of frame t into frame t+1.
-
-  E_t, E_t1: poses in the world, f32[..., 4, 4] (or SE(2) [..., 3, 3]).
-  """
-  xp, (E_t, E_t1) = _xp_cast(E_t, E_t1)
-  inv = se3_inverse(E_t1)
-  return xp.matmul(inv, E_t) if xp is np else jnp.matmul(inv, E_t, precision=_HIGHEST)
-
-
-def yaw_wrap(yaw: Any):
-  """Wraps angles to [-pi, pi)."""
-  xp, (yaw,) = _xp_cast(yaw)
-  return (yaw + math.pi) % (2 * math.pi) - math.pi

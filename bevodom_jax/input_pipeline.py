@@ -39,6 +39,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from bevodom_jax import example_spec as spec
+from bevodom_jax import poses
 from bevodom_jax.config import DataConfig
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -85,14 +86,6 @@ def _options(tf, data_cfg: DataConfig):
 # NumPy helpers (host): geometry of the targets, counter-based randomness, the pair plan.
 
 
-def relative_3dof(pose_i: np.ndarray, pose_j: np.ndarray) -> np.ndarray:
-  """x, y, yaw of inv(E_j) @ E_i for planar poses `f64[..., 3]` (x, y, yaw) -> f64[..., 3]."""
-  dx, dy = pose_i[..., 0] - pose_j[..., 0], pose_i[..., 1] - pose_j[..., 1]
-  c, s = np.cos(pose_j[..., 2]), np.sin(pose_j[..., 2])
-  dyaw = pose_i[..., 2] - pose_j[..., 2]
-  return np.stack([c * dx + s * dy, -s * dx + c * dy, np.arctan2(np.sin(dyaw), np.cos(dyaw))], -1)
-
-
 _MASK64 = (1 << 64) - 1
 _PURPOSE_SHARD_ORDER, _PURPOSE_PAIR_ORDER, _PURPOSE_LIST, _PURPOSE_PICK = 1, 2, 3, 4
 
@@ -134,7 +127,7 @@ def pair_candidates(poses_3dof: np.ndarray, data_cfg: DataConfig) -> tuple[np.nd
   allowed = j > i if data_cfg.pair_direction == "forward" else j != i
   within = allowed & (dist <= data_cfg.pair_max_dist_m)
   near = within & (dist >= data_cfg.pair_min_dist_m)
-  dyaw = np.abs((p[None, :, 2] - p[:, None, 2] + np.pi) % (2 * np.pi) - np.pi)  # [i, j] rad
+  dyaw = np.abs(poses.wrap_yaw(p[None, :, 2] - p[:, None, 2]))  # [i, j] rad
   rot = within & (dyaw >= np.deg2rad(data_cfg.rotation_min_deg)) & (
       dyaw <= np.deg2rad(data_cfg.rotation_max_deg))
   return near, rot
@@ -314,6 +307,8 @@ def _pair_fn(tf) -> Callable:
   """(frames dict [F, ...], ij i32[2]) -> one example dict (images still uint8)."""
 
   def make(frames, ij):
+    # The TF twin of `poses.relative_3dof(p_i, p_j, wrap=poses.wrap_yaw_atan2)` and of
+    # `poses.relative_pose(E_i, E_j)` (the NumPy ground truth in `sequence_ground_truth`).
     i, j = ij[0], ij[1]
     pi, pj = frames["pose_3dof"][i], frames["pose_3dof"][j]
     dx, dy = pi[0] - pj[0], pi[1] - pj[1]
@@ -488,7 +483,8 @@ def sequence_ground_truth(tfrecord_root: str, sequence: str, frame_step: int = 1
   idx = np.arange(0, seq.num_frames, frame_step, dtype=np.int64)
   p3 = seq.ego_poses_3dof[idx]
   return {"frame_indices": idx, "timestamps": seq.times[idx], "ego_poses": seq.ego_poses[idx],
-          "ego_poses_3dof": p3, "rel_3dof": relative_3dof(p3[:-1], p3[1:])}
+          "ego_poses_3dof": p3,
+          "rel_3dof": poses.relative_3dof(p3[:-1], p3[1:], wrap=poses.wrap_yaw_atan2)}
 
 
 def mean_motion(tfrecord_root: str, sequences: tuple[str, ...] | list[str],

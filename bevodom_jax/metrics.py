@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from bevodom_jax import poses as poses_lib
+
 KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
 # Steps whose GT translation is shorter than this are skipped by the per-step scale drift (a
@@ -27,8 +29,9 @@ MIN_STEP_M = 0.01
 # finite drift instead of inf).
 _MIN_DISPLACEMENT_M = 1e-9
 
-# Ego axes from camera axes (DESIGN.md `cam_to_ego` rotation).
-_CAM_TO_EGO_ROT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+# Ego axes from camera axes (DESIGN.md `cam_to_ego` rotation), f64[3, 3] read-only; kept for
+# callers and tests (`cam_axes_to_ego_axes` uses `poses.CAM_TO_EGO`).
+_CAM_TO_EGO_ROT = poses_lib.CAM_TO_EGO[:3, :3]
 
 
 def _as_poses(poses: Any, name: str) -> np.ndarray:
@@ -49,16 +52,6 @@ def _check_pair(gt: Any, est: Any) -> tuple[np.ndarray, np.ndarray]:
   return gt, est
 
 
-def invert_rigid(poses: np.ndarray) -> np.ndarray:
-  """Closed-form inverse of rigid transforms, `f64[..., 4, 4]`."""
-  rot_t = np.swapaxes(poses[..., :3, :3], -1, -2)
-  out = np.zeros_like(poses)
-  out[..., :3, :3] = rot_t
-  out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot_t, poses[..., :3, 3])
-  out[..., 3, 3] = 1.0
-  return out
-
-
 # ---------------------------------------------------------------------------------------------
 # Chaining.
 
@@ -72,13 +65,8 @@ def chain_relative(rel: Any) -> np.ndarray:
     f64[M+1, 4, 4] with `P_0 = I` and `P_{k+1} = P_k @ inv(T_{k+1<-k})` (R§7, the geometrically
     correct order).
   """
-  rel = _as_poses(rel, "rel")
-  poses = np.empty((rel.shape[0] + 1, 4, 4))
-  poses[0] = np.eye(4)
-  rel_inv = np.linalg.inv(rel)  # general inverse: tolerates slightly non-orthonormal inputs
-  for k in range(rel.shape[0]):
-    poses[k + 1] = poses[k] @ rel_inv[k]
-  return poses
+  # General inverse: tolerates slightly non-orthonormal inputs.
+  return poses_lib.chain_relative(_as_poses(rel, "rel"))
 
 
 def chain_relative_authors(rel: Any, *, include_identity: bool = True) -> np.ndarray:
@@ -103,8 +91,7 @@ def chain_relative_authors(rel: Any, *, include_identity: bool = True) -> np.nda
 
 def relative_from_absolute(poses: Any) -> np.ndarray:
   """`f64[N, 4, 4]` absolute -> `f64[N-1, 4, 4]` relative `T_{k+1<-k} = inv(P_{k+1}) P_k`."""
-  poses = _as_poses(poses, "poses")
-  return invert_rigid(poses[1:]) @ poses[:-1]
+  return poses_lib.relative_from_absolute(_as_poses(poses, "poses"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -153,8 +140,8 @@ def kitti_rte_rre(gt: Any, est: Any, *, step: int = 10,
     lasts = np.searchsorted(dist, dist[firsts_all] + length, side="right")  # first dist > d + L
     valid = lasts < n
     firsts, lasts = firsts_all[valid], lasts[valid]
-    delta_gt = invert_rigid(gt[firsts]) @ gt[lasts]
-    delta_est = invert_rigid(est[firsts]) @ est[lasts]
+    delta_gt = poses_lib.se3_inverse(gt[firsts]) @ gt[lasts]
+    delta_est = poses_lib.se3_inverse(est[firsts]) @ est[lasts]
     err = np.linalg.inv(delta_est) @ delta_gt
     t_err = np.linalg.norm(err[:, :3, 3], axis=1) / length
     r_err = _rotation_angle(err[:, :3, :3]) / length
@@ -328,25 +315,13 @@ def planar_3dof(poses: Any) -> np.ndarray:
   Returns:
     f64[N, 4, 4] planar poses.
   """
-  poses = _as_poses(poses, "poses")
-  yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])  # ZYX Euler: R = Rz(yaw) Ry(pitch) Rx(roll)
-  c, s = np.cos(yaw), np.sin(yaw)
-  out = np.zeros_like(poses)
-  out[:, 0, 0], out[:, 0, 1] = c, -s
-  out[:, 1, 0], out[:, 1, 1] = s, c
-  out[:, 2, 2] = 1.0
-  out[:, 0, 3] = poses[:, 0, 3]
-  out[:, 1, 3] = poses[:, 1, 3]
-  out[:, 3, 3] = 1.0
-  return out
+  # ZYX Euler: R = Rz(yaw) Ry(pitch) Rx(roll); yaw = atan2(R10, R00).
+  return poses_lib.planar_se3(_as_poses(poses, "poses"))
 
 
 def cam_axes_to_ego_axes(poses: Any) -> np.ndarray:
   """Conjugate camera-convention poses by the camera->ego axis rotation, `C P C^-1`."""
-  poses = _as_poses(poses, "poses")
-  conj = np.eye(4)
-  conj[:3, :3] = _CAM_TO_EGO_ROT
-  return conj @ poses @ conj.T
+  return poses_lib.cam_to_ego_frame(_as_poses(poses, "poses"), poses_lib.CAM_TO_EGO)
 
 
 def _metrics_block(gt: np.ndarray, est: np.ndarray, segment_m: float) -> dict[str, Any]:

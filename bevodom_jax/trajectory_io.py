@@ -2,16 +2,19 @@
 
 KITTI: one pose per line, 12 numbers = the row-major 3x4 [R | t] of the camera-0 pose in the
 world (first line identity for a GT sequence). TUM: `timestamp tx ty tz qx qy qz qw`. Writes are
-atomic (temporary file in the target folder, then `os.replace`).
+atomic (`io_utils.write_atomic`: temporary file in the target folder, fsync, then `os.replace`).
+The pose conversions are `bevodom_jax.poses`.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import Any
 
 import numpy as np
+
+from bevodom_jax import io_utils
+from bevodom_jax import poses as poses_lib
 
 # A rotation block further than this from orthonormal is refused when writing a quaternion.
 _ORTHONORMAL_TOL = 1e-4
@@ -24,23 +27,6 @@ def _check_poses(poses: Any, what: str) -> np.ndarray:
   if not np.all(np.isfinite(poses)):
     raise ValueError(f"{what}: poses contain NaN or inf")
   return poses
-
-
-def _write_atomic(path: str | os.PathLike, text: str) -> None:
-  path = os.fspath(path)
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "w") as f:
-      f.write(text)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
 
 
 def _data_lines(path: str | os.PathLike):
@@ -74,7 +60,7 @@ def write_kitti(path: str | os.PathLike, poses: Any) -> None:
   """Write f64[N, 4, 4] poses as KITTI lines (row-major 3x4, `%.9e`)."""
   poses = _check_poses(poses, os.fspath(path))
   lines = [" ".join(f"{v:.9e}" for v in p[:3, :4].reshape(-1)) for p in poses]
-  _write_atomic(path, "".join(line + "\n" for line in lines))
+  io_utils.write_atomic(path, "".join(line + "\n" for line in lines), fsync=True)
 
 
 def read_kitti(path: str | os.PathLike) -> np.ndarray:
@@ -145,7 +131,7 @@ def write_tum(path: str | os.PathLike, times: Any, poses: Any) -> None:
     q = rotation_to_quaternion(rot)
     t = pose[:3, 3]
     lines.append(f"{stamp:.9f} " + " ".join(f"{v:.9e}" for v in (*t, *q)))
-  _write_atomic(path, "".join(line + "\n" for line in lines))
+  io_utils.write_atomic(path, "".join(line + "\n" for line in lines), fsync=True)
 
 
 def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -169,28 +155,9 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 # Ego <-> camera-0 convention.
 
 
-def _offset_transform(cam2_offset: Any) -> np.ndarray:
-  offset = np.asarray(cam2_offset, dtype=np.float64).reshape(-1)
-  if offset.shape != (3,):
-    raise ValueError(f"cam2_offset: expected f64[3] (t2 = inv(K) P2[:, 3]), got {offset.shape}")
-  shift = np.eye(4)
-  shift[:3, 3] = offset
-  return shift
-
-
-def _check_cam_to_ego(cam_to_ego: Any) -> np.ndarray:
-  cam_to_ego = np.asarray(cam_to_ego, dtype=np.float64)
-  if cam_to_ego.shape != (4, 4):
-    raise ValueError(f"cam_to_ego: expected f64[4, 4], got {cam_to_ego.shape}")
-  return cam_to_ego
-
-
 def cam0_to_ego_trajectory(poses_cam0: Any, cam_to_ego: Any, cam2_offset: Any) -> np.ndarray:
   """Ego poses `E_i = C @ (P0_i @ [I | -t2]) @ inv(C)` (DESIGN.md), f64[N, 4, 4]."""
-  poses_cam0 = _check_poses(poses_cam0, "poses_cam0")
-  conj = _check_cam_to_ego(cam_to_ego)
-  to_cam2 = np.linalg.inv(_offset_transform(cam2_offset))  # [I | -t2]
-  return conj @ poses_cam0 @ to_cam2 @ np.linalg.inv(conj)
+  return poses_lib.cam0_to_ego(_check_poses(poses_cam0, "poses_cam0"), cam2_offset, cam_to_ego)
 
 
 def ego_to_cam0_trajectory(ego_poses: Any, cam_to_ego: Any, cam2_offset: Any) -> np.ndarray:
@@ -206,7 +173,5 @@ def ego_to_cam0_trajectory(ego_poses: Any, cam_to_ego: Any, cam2_offset: Any) ->
   Returns:
     f64[N, 4, 4].
   """
-  ego_poses = _check_poses(ego_poses, "ego_poses")
-  conj = _check_cam_to_ego(cam_to_ego)
-  poses_cam0 = np.linalg.inv(conj) @ ego_poses @ conj @ _offset_transform(cam2_offset)
-  return np.linalg.inv(poses_cam0[0]) @ poses_cam0
+  poses_cam0 = poses_lib.ego_to_cam0(_check_poses(ego_poses, "ego_poses"), cam2_offset, cam_to_ego)
+  return poses_lib.relative_to_first(poses_cam0)

@@ -25,6 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from bevodom_jax import example_spec as spec
+from bevodom_jax import poses as poses_lib
 from data_prep import tfrecord_writer
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -225,9 +226,6 @@ def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None
 # ---------------------------------------------------------------------------------------------
 # A small fake KITTI-layout folder (tests and the benchmark; no real scene, known poses).
 
-_C = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], np.float64)
-
-
 def fake_ego_trajectory(num_frames: int, seed: int = 0) -> np.ndarray:
   """f64[N, 4, 4] ego poses: straight stretches (~1 m/frame), slow tight turns (0.3 m and
   6 deg per frame), a stop, plus small z / roll / pitch wobble (so 6-DoF != 3-DoF)."""
@@ -286,9 +284,7 @@ def write_fake_layout(root: str, sequences: dict[str, int], image_size: tuple[in
       fh.writelines(f"{0.1037 * i:.6e}\n" for i in range(n))
     ego = fake_ego_trajectory(n, seed + k)
     truth[name] = {"ego_poses": ego, "K": K, "t2": t2}
-    shift = np.eye(4)
-    shift[:3, 3] = t2  # pose_cam0 = pose_cam2 @ [I | t2]
-    cam0 = np.linalg.inv(_C) @ ego @ _C @ shift
+    cam0 = poses_lib.ego_to_cam0(ego, t2)  # inv(C) @ ego @ C @ [I | t2]
     np.savetxt(os.path.join(root, "poses", f"{name}.txt"), cam0[:, :3].reshape(n, 12), "%.12e")
     # Smooth texture plus fine noise (PNG sizes not far from real footage), moving per frame.
     big = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 4 * n, 3)), (0, 0), 3.0)

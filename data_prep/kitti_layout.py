@@ -12,8 +12,9 @@ at the camera-2 centre. ``P2 = K [I | t2]`` with ``t2 = inv(K) P2[:, 3]``, so ``
 t2`` and the camera-2 pose is ``pose_cam0 @ [I | -t2]``. Ego pose ``E = C pose_cam2 inv(C)`` with
 ``C = cam_to_ego``. Relative targets are ``T_{t+1<-t} = inv(E_{t+1}) @ E_t``.
 
-Pure NumPy + OpenCV: no JAX, no TensorFlow. Every malformed input raises `KittiFormatError` naming
-the file (and line / field) and what was expected.
+Pure NumPy + OpenCV: no JAX, no TensorFlow. The pose algebra is `bevodom_jax.poses` (on NumPy
+float64 data it never imports JAX). Every malformed input raises `KittiFormatError` naming the
+file (and line / field) and what was expected.
 """
 
 from __future__ import annotations
@@ -25,11 +26,12 @@ import re
 import cv2
 import numpy as np
 
+from bevodom_jax import io_utils
+from bevodom_jax import poses as poses_lib
+
 # Maps camera points into ego (x fwd, y left, z up): x_ego = z_cam, y_ego = -x_cam, z_ego = -y_cam.
-CAM_TO_EGO = np.array([[0.0, 0.0, 1.0, 0.0],
-                       [-1.0, 0.0, 0.0, 0.0],
-                       [0.0, -1.0, 0.0, 0.0],
-                       [0.0, 0.0, 0.0, 1.0]])
+# f64[4, 4], read-only (`Sequence.cam_to_ego` holds a copy).
+CAM_TO_EGO = poses_lib.CAM_TO_EGO
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -72,8 +74,7 @@ class Sequence:
 
   def ego_poses(self) -> np.ndarray:
     """f64[N, 4, 4] 6-DoF ego poses ``E_i = C pose_cam2_i inv(C)`` (C = cam_to_ego)."""
-    c = self.cam_to_ego
-    return c @ self.cam2_poses() @ np.linalg.inv(c)
+    return poses_lib.cam0_to_ego(self._require_poses(), self.cam2_offset, self.cam_to_ego)
 
   def ego_poses_3dof(self) -> np.ndarray:
     """f64[N, 3] (x, y, yaw) of the ego poses projected to the plane (ZYX yaw; roll, pitch, z dropped)."""
@@ -88,47 +89,42 @@ class Sequence:
 
 
 # ---------------------------------------------------------------------------------------------
-# Pose algebra (float64).
+# Pose algebra (float64 NumPy in and out; the maths is `bevodom_jax.poses`).
 
 
 def planar_from_pose(poses: np.ndarray) -> np.ndarray:
   """f64[..., 3] (x, y, yaw) from f64[..., 4, 4] poses; yaw = atan2(R10, R00) (ZYX Euler)."""
-  poses = np.asarray(poses, np.float64)
-  yaw = np.arctan2(poses[..., 1, 0], poses[..., 0, 0])
-  return np.stack([poses[..., 0, 3], poses[..., 1, 3], yaw], axis=-1)
+  return poses_lib.se3_to_3dof(np.asarray(poses, np.float64))
 
 
 def pose_from_planar(xy_yaw: np.ndarray) -> np.ndarray:
   """f64[..., 4, 4] SE(2)-in-SE(3) poses from f64[..., 3] (x, y, yaw)."""
-  p = np.asarray(xy_yaw, np.float64)
-  c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-  out = np.zeros(p.shape[:-1] + (4, 4))
-  out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
-  out[..., 2, 2] = out[..., 3, 3] = 1.0
-  out[..., 0, 3], out[..., 1, 3] = p[..., 0], p[..., 1]
-  return out
+  return poses_lib.se3_from_xyyaw(np.asarray(xy_yaw, np.float64))
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
-  """Angles wrapped to [-pi, pi)."""
-  return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+  """Angles wrapped to [-pi, pi) (`poses.wrap_yaw`; float32 stays float32, the rest is float64)."""
+  a = np.asarray(a)
+  return poses_lib.wrap_yaw(a if a.dtype == np.float32 else a.astype(np.float64))
 
 
 def relative_6dof(E_t: np.ndarray, E_t1: np.ndarray) -> np.ndarray:
-  """f64[..., 4, 4] ``T_{t+1<-t} = inv(E_{t+1}) @ E_t`` (maps points of frame t into frame t+1)."""
-  return np.linalg.inv(np.asarray(E_t1, np.float64)) @ np.asarray(E_t, np.float64)
+  """f64[..., 4, 4] ``T_{t+1<-t} = inv(E_{t+1}) @ E_t`` (maps points of frame t into frame t+1).
+
+  General matrix inverse (`poses.relative_pose(..., rigid=False)`): file poses are only
+  orthonormal to ~1e-6.
+  """
+  return poses_lib.relative_pose(np.asarray(E_t, np.float64), np.asarray(E_t1, np.float64),
+                                 rigid=False)
 
 
 def relative_3dof(p_t: np.ndarray, p_t1: np.ndarray) -> np.ndarray:
-  """f64[..., 3] (x, y, yaw) of ``T_{t+1<-t}`` between planar poses f64[..., 3] (x, y, yaw)."""
-  p_t = np.asarray(p_t, np.float64)
-  p_t1 = np.asarray(p_t1, np.float64)
-  dx = p_t[..., 0] - p_t1[..., 0]
-  dy = p_t[..., 1] - p_t1[..., 1]
-  c, s = np.cos(p_t1[..., 2]), np.sin(p_t1[..., 2])
-  # R(-yaw_{t+1}) (t_t - t_{t+1}), yaw_t - yaw_{t+1}.
-  return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(p_t[..., 2] - p_t1[..., 2])],
-                  axis=-1)
+  """f64[..., 3] (x, y, yaw) of ``T_{t+1<-t}`` between planar poses f64[..., 3] (x, y, yaw).
+
+  `poses.relative_3dof` with the yaw wrapped to [-pi, pi).
+  """
+  return poses_lib.relative_3dof(np.asarray(p_t, np.float64), np.asarray(p_t1, np.float64),
+                                 wrap=poses_lib.wrap_yaw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -224,12 +220,8 @@ def read_times(path: str) -> np.ndarray:
 
 
 def write_atomic(path: str, data: bytes | str) -> None:
-  """Writes `data` to a temporary name next to `path`, then renames it into place."""
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "wb") as f:
-    f.write(data.encode("ascii") if isinstance(data, str) else data)
-  os.replace(tmp, path)
+  """Writes `data` (bytes or ASCII text) to ``<path>.tmp-<pid>``, then renames it into place."""
+  io_utils.write_atomic(path, data, encoding="ascii", tmp_path=f"{path}.tmp-{os.getpid()}")
 
 
 def format_matrix_line(values: np.ndarray) -> str:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bevodom_jax import poses as poses_lib
+
 # Rows per block of the chunked distance computation: 512 x 5000 x 8 B = 20 MB per temporary.
 _ROW_BLOCK = 512
 
@@ -50,7 +52,7 @@ def train_pair_candidates(ego_3dof: np.ndarray, *, min_dist: float, max_dist: fl
     rows = poses[start:stop, None, :]  # [R, 1, 3]
     cols = poses[None, c0:c1, :]  # [1, C, 3]
     dist = np.hypot(cols[..., 0] - rows[..., 0], cols[..., 1] - rows[..., 1])  # [R, C]
-    dyaw = np.abs((cols[..., 2] - rows[..., 2] + np.pi) % (2 * np.pi) - np.pi)  # [R, C]
+    dyaw = np.abs(poses_lib.wrap_yaw(cols[..., 2] - rows[..., 2]))  # [R, C]
     i_idx = np.arange(start, stop)[:, None]
     j_idx = np.arange(c0, c1)[None, :]
     allowed = j_idx > i_idx if forward_only else j_idx != i_idx

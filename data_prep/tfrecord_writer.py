@@ -16,6 +16,7 @@ import os
 from typing import Any, Iterable
 
 from bevodom_jax import example_spec as spec
+from bevodom_jax import io_utils
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,12 +73,9 @@ def serialize_frame(values: dict[str, Any]) -> bytes:
 
 
 def write_json_atomic(path: str, obj: Any) -> None:
-  tmp = path + spec.TMP_SUFFIX
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=1)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
+  """`obj` as JSON via `<path>.tmp` (which `remove_stale` recognises), fsync, rename."""
+  io_utils.write_atomic(path, json.dumps(obj, indent=1), tmp_path=path + spec.TMP_SUFFIX,
+                        fsync=True)
 
 
 def _sha256_file(path: str) -> str:
@@ -117,26 +115,18 @@ def write_shard(out_dir: str, plan: ShardPlan, fingerprint: str,
 
   tf = import_tf()
   path = os.path.join(out_dir, plan.file)
-  tmp = path + spec.TMP_SUFFIX
   for stale in (path + spec.DONE_SUFFIX, path):  # never leave an old record next to a new file
     if os.path.exists(stale):
       os.remove(stale)
   count = 0
-  try:
+  with io_utils.atomic_path(path, tmp_path=path + spec.TMP_SUFFIX, fsync=True) as tmp:
     with tf.io.TFRecordWriter(tmp) as writer:
       for example in examples:
         writer.write(example)
         count += 1
     if count != plan.num_frames:
       raise ValueError(f"{plan.file}: got {count} frames, planned {plan.num_frames}")
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
-  with open(tmp, "rb") as f:
-    os.fsync(f.fileno())
-  sha = _sha256_file(tmp)
-  os.replace(tmp, path)
+    sha = _sha256_file(tmp)
   rec = _record(plan, os.path.getsize(path), sha, fingerprint)
   write_json_atomic(path + spec.DONE_SUFFIX, rec)
   return rec
