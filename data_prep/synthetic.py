@@ -1,9 +1,9 @@
 """A seeded procedural city rendered into the exact KITTI odometry layout.
 
 ``python -m data_prep.synthetic --out DIR [--sequences 00,01,...] [--frames N] [--seed S]
-[--workers W] [--shake] [--exposure]`` writes ``DIR/sequences/NN/{image_2/NNNNNN.png, calib.txt,
-times.txt}`` and ``DIR/poses/NN.txt`` (camera-0 poses, KITTI convention: the first camera-0 frame
-is the world frame), readable by `data_prep.kitti_layout.load_sequence`.
+[--workers W] [--shake] [--exposure] [--style NAME]`` writes ``DIR/sequences/NN/{image_2/
+NNNNNN.png, calib.txt, times.txt}`` and ``DIR/poses/NN.txt`` (camera-0 poses, KITTI convention:
+the first camera-0 frame is the world frame), readable by `data_prep.kitti_layout.load_sequence`.
 
 World (a right-handed "city" frame: X east, Y north, Z up, ground at Z = 0):
 - A grid of roads at irregular spacings (70-130 m): two lanes plus parking strips (5.5 m half
@@ -22,6 +22,9 @@ World (a right-handed "city" frame: X east, Y north, Z up, ground at Z = 0):
   with a smooth (sin^2) curvature profile, speeds 0-15 m/s with bounded acceleration and braking,
   stops at intersections, slight lateral wander and acceleration pitch; ``--shake`` adds
   NCLT-like pitch/roll vibration, ``--exposure`` frame-to-frame gain changes.
+- Styles (``--style``, `STYLES`): named looks (palettes, texture scales, building/tree/pole/car
+  densities, road markings) for held-out worlds: `default`, `suburb`, `industrial`. A style
+  changes the images only; the road grid and the trajectories (poses) are the same.
 
 Camera: KITTI-like image_2 (1241 x 376, fx = fy = 718.856, cx = 607.1928, cy = 185.2157), 1.65 m
 above the ground, P2 with the real camera-2 baseline term. The ego origin is the camera-2 centre
@@ -100,11 +103,125 @@ GROUND_FAR_M = 600.0
 CULL_BUILDING_M = 130.0
 CULL_SMALL_M = 70.0
 FOG_M = 450.0  # fog transmittance exp(-range / FOG_M)
-SKY_HORIZON = np.array([205.0, 212.0, 220.0], np.float32)
-SKY_ZENITH = np.array([95.0, 140.0, 210.0], np.float32)
 
 # Materials (box kinds).
 BUILDING, CAR, POLE, TRUNK, CANOPY, FLAT = range(6)  # FLAT: unlit, unfogged (geometry tests)
+
+
+# ---------------------------------------------------------------------------------------------
+# Styles: the look of the world (held-out looks check that a model is not tuned to one look).
+
+RGB = tuple[float, float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class Style:
+  """Look parameters of a world: palettes, texture scales, densities and road markings.
+
+  The defaults are the `default` look. A style changes neither the road grid nor the
+  trajectories (same poses for the same seed). Caches record the style by name only: a changed
+  look needs a new name (or a `GENERATOR_VERSION` bump, which invalidates every cache).
+  """
+
+  name: str = "default"
+  # Ground palette and texture. The texture scales multiply the texel sizes (> 1: coarser), the
+  # contrasts the texture amplitudes.
+  asphalt: RGB = (82, 82, 86)
+  sidewalk: RGB = (150, 146, 139)
+  kerb: RGB = (178, 175, 168)
+  grass: RGB = (68, 96, 44)  # yard shades run from grass to dirt with the mid-scale texture
+  dirt: RGB = (118, 104, 78)
+  ground_texture_scale: float = 1.0
+  asphalt_contrast: float = 1.0
+  # Road markings: centre line "dashed" (3 m on, 6 m off), "solid" or "none"; edge lines; stop
+  # lines and zebra crossings at intersections.
+  centre_line: str = "dashed"
+  edge_lines: bool = True
+  crossings: bool = True
+  marking: RGB = (222, 222, 214)
+  centre_marking: RGB = (222, 222, 214)
+  # Sky (horizon, also the fog colour, and zenith).
+  sky_horizon: RGB = (205, 212, 220)
+  sky_zenith: RGB = (95, 140, 210)
+  # Buildings: facade hues (times a tone), sizes (m), gaps, setbacks, heights
+  # clip(gamma(4, 3) x district factor), window glass, facade texture.
+  facade_colors: tuple[RGB, ...] = ((200, 185, 160), (180, 90, 70), (210, 205, 195),
+                                    (150, 150, 155), (225, 210, 170), (120, 110, 100))
+  facade_tone: tuple[float, float] = (0.55, 1.0)
+  park_fraction: float = 0.12  # blocks without buildings (more trees)
+  building_width: tuple[float, float] = (8.0, 30.0)
+  building_depth: tuple[float, float] = (8.0, 18.0)
+  no_gap_fraction: float = 0.35  # buildings that touch their neighbour
+  gap: tuple[float, float] = (1.0, 8.0)
+  setback_fraction: float = 0.6  # the others stand 0.3 m behind the sidewalk
+  setback: tuple[float, float] = (0.5, 6.0)
+  district_height: tuple[float, float] = (0.7, 1.5)
+  height: tuple[float, float] = (4.0, 32.0)
+  shop_fraction: float = 0.4
+  glass: RGB = (48, 58, 70)
+  facade_texture_scale: float = 1.0
+  facade_contrast: float = 1.0
+  # Trees (trees per yard / park block, street trees: chance to start / continue a row and
+  # spacing), poles (spacing), parked cars (chance per free slot).
+  yard_trees: tuple[int, int] = (0, 5)  # rng.integers range (high exclusive)
+  park_trees: tuple[int, int] = (6, 14)
+  street_tree_chance: float = 0.6
+  street_tree_spacing: tuple[float, float] = (12.0, 30.0)
+  trunk: RGB = (95, 75, 55)
+  foliage: RGB = (60, 100, 45)
+  pole_spacing: tuple[float, float] = (25.0, 45.0)
+  pole: RGB = (125, 125, 128)
+  parked_car_chance: float = 0.55
+
+  def __post_init__(self):
+    if self.centre_line not in ("dashed", "solid", "none"):
+      raise ValueError(f"style {self.name!r}: centre_line must be dashed, solid or none, got "
+                       f"{self.centre_line!r}")
+
+
+_DEFAULT_STYLE = Style()
+STYLES = {s.name: s for s in (
+    _DEFAULT_STYLE,
+    # Sparse low houses with front yards, many trees, no centre or edge lines, warm/green
+    # palette, coarser asphalt.
+    dataclasses.replace(
+        _DEFAULT_STYLE, name="suburb", asphalt=(96, 92, 86), sidewalk=(172, 162, 142),
+        kerb=(190, 182, 165), grass=(62, 118, 38), dirt=(112, 112, 58),
+        ground_texture_scale=1.8, asphalt_contrast=1.25, centre_line="none", edge_lines=False,
+        sky_horizon=(226, 218, 198), sky_zenith=(105, 155, 205),
+        facade_colors=((232, 216, 182), (205, 150, 112), (172, 192, 158), (238, 228, 212),
+                       (188, 122, 92), (214, 196, 140)),
+        facade_tone=(0.75, 1.0), park_fraction=0.3, building_width=(8.0, 15.0),
+        building_depth=(8.0, 12.0), no_gap_fraction=0.05, gap=(6.0, 18.0), setback_fraction=0.9,
+        setback=(4.0, 9.0), district_height=(0.3, 0.55), height=(3.5, 9.0), shop_fraction=0.05,
+        facade_texture_scale=1.5, yard_trees=(6, 14), park_trees=(12, 24), street_tree_chance=0.9,
+        street_tree_spacing=(8.0, 16.0), foliage=(52, 112, 40), pole_spacing=(40.0, 70.0),
+        parked_car_chance=0.3),
+    # Dense large grey/blue halls and blocks, few trees, yellow solid centre line, finer and
+    # higher-contrast facade texture, finer asphalt.
+    dataclasses.replace(
+        _DEFAULT_STYLE, name="industrial", asphalt=(70, 74, 80), sidewalk=(132, 136, 142),
+        kerb=(158, 161, 166), grass=(78, 88, 62), dirt=(104, 100, 92), ground_texture_scale=0.6,
+        asphalt_contrast=0.85, centre_line="solid", marking=(214, 218, 222),
+        centre_marking=(228, 184, 40), sky_horizon=(188, 196, 208), sky_zenith=(118, 138, 170),
+        facade_colors=((140, 150, 166), (110, 120, 136), (172, 176, 182), (90, 100, 116),
+                       (158, 160, 152), (120, 132, 152)),
+        facade_tone=(0.7, 1.0), park_fraction=0.03, building_width=(20.0, 45.0),
+        building_depth=(14.0, 26.0), no_gap_fraction=0.7, gap=(1.0, 4.0),
+        district_height=(1.0, 1.8), height=(6.0, 40.0), shop_fraction=0.1, glass=(62, 78, 98),
+        facade_texture_scale=0.5, facade_contrast=1.5, yard_trees=(0, 2), park_trees=(2, 5),
+        street_tree_chance=0.15, pole_spacing=(15.0, 25.0), pole=(150, 150, 140),
+        parked_car_chance=0.7),
+)}
+
+
+def get_style(style: "str | Style") -> Style:
+  """The preset named `style` (a `Style` passes through); ValueError listing the known names."""
+  if isinstance(style, Style):
+    return style
+  if style not in STYLES:
+    raise ValueError(f"unknown synthetic style {style!r}; known: {sorted(STYLES)}")
+  return STYLES[style]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -277,10 +394,14 @@ def make_box(lo, hi, kind: int, color, param=(0.0, 0.0, 0.0, 0.0)) -> Boxes:
 
 
 class World:
-  """The seeded city: road grid, ground textures, lazily generated block contents."""
+  """The seeded city: road grid, ground textures, lazily generated block contents.
 
-  def __init__(self, seed: int = 0):
+  `style` (a `STYLES` name or a `Style`) sets the look; the road grid depends on the seed alone.
+  """
+
+  def __init__(self, seed: int = 0, style: "str | Style" = "default"):
     self.seed = int(seed)
+    self.style = get_style(style)
     rng = np.random.default_rng([self.seed, 7001])
     self.road_x = np.cumsum(np.concatenate([[0.0], rng.uniform(*ROAD_SPACING_M, NUM_ROADS[0] - 1)]))
     self.road_y = np.cumsum(np.concatenate([[0.0], rng.uniform(*ROAD_SPACING_M, NUM_ROADS[1] - 1)]))
@@ -306,11 +427,28 @@ class World:
     if self._tiles is None:
       rng = np.random.default_rng([self.seed, 7002])
       self._tiles = self._make_tiles(rng)
+      # The style rescales the ground and facade textures by their texel sizes (the same noise
+      # arrays); clouds and foliage keep the unscaled tiles.
+      g, f = self.style.ground_texture_scale, self.style.facade_texture_scale
+      self._ground_tiles = tuple(dataclasses.replace(t, texel_m=t.texel_m * g) for t in self._tiles)
+      self._facade_tile = dataclasses.replace(self._tiles[1], texel_m=self._tiles[1].texel_m * f)
     return self._tiles
 
   fine = property(lambda self: self._textures()[0])
   mid = property(lambda self: self._textures()[1])
   coarse = property(lambda self: self._textures()[2])
+
+  @property
+  def ground_tiles(self) -> tuple[_Tile, _Tile, _Tile]:
+    """(fine, mid, coarse) tiles of the ground, scaled by the style."""
+    self._textures()
+    return self._ground_tiles
+
+  @property
+  def facade_tile(self) -> _Tile:
+    """The 16 cm tile scaled by the style, for facades and other box faces."""
+    self._textures()
+    return self._facade_tile
 
   @staticmethod
   def _make_tiles(rng: np.random.Generator) -> tuple[_Tile, _Tile, _Tile]:
@@ -385,8 +523,10 @@ class World:
     def add(l, h, k, c, p=(0.0, 0.0, 0.0, 0.0)):
       lo.append(l), hi.append(h), kind.append(k), color.append(c), param.append(p)
 
-    park = rng.random() < 0.12
-    district_height = rng.uniform(0.7, 1.5)
+    # Every draw below takes its range from the style, in the same order whatever the style.
+    st = self.style
+    park = rng.random() < st.park_fraction
+    district_height = rng.uniform(*st.district_height)
     # Buildings along the four sides, facing the roads; sides in (axis, side sign) order.
     if not park:
       for side in range(4):
@@ -396,26 +536,25 @@ class World:
           a0, a1 = a0 + 14.0, a1 - 14.0
         pos = a0 + rng.uniform(0, 4)
         while pos < a1 - 6:
-          width = min(rng.uniform(8, 30), a1 - pos)
-          depth = rng.uniform(8, 18)
-          setback = rng.uniform(0.5, 6.0) if rng.random() < 0.6 else 0.3
-          height = float(np.clip(rng.gamma(4.0, 3.0) * district_height, 4.0, 32.0))
+          width = min(rng.uniform(*st.building_width), a1 - pos)
+          depth = rng.uniform(*st.building_depth)
+          setback = rng.uniform(*st.setback) if rng.random() < st.setback_fraction else 0.3
+          height = float(np.clip(rng.gamma(4.0, 3.0) * district_height, *st.height))
           if along_x:
             ylo = y0 + setback if side == 0 else y1 - setback - depth
             l, h = (pos, ylo, 0.0), (pos + width, ylo + depth, height)
           else:
             xlo = x0 + setback if side == 2 else x1 - setback - depth
             l, h = (xlo, pos, 0.0), (xlo + depth, pos + width, height)
-          tone = rng.uniform(0.55, 1.0)
-          hue = rng.choice([(200, 185, 160), (180, 90, 70), (210, 205, 195), (150, 150, 155),
-                            (225, 210, 170), (120, 110, 100)])
+          tone = rng.uniform(*st.facade_tone)
+          hue = rng.choice(st.facade_colors)
           spacing = rng.uniform(2.4, 4.0)
           add(l, h, BUILDING, tuple(float(c) * tone for c in hue),
               (spacing, spacing * rng.uniform(0.35, 0.65), rng.uniform(2.8, 3.6),
-               float(rng.random() < 0.4)))
-          pos += width + (0.0 if rng.random() < 0.35 else rng.uniform(1.0, 8.0))
+               float(rng.random() < st.shop_fraction)))
+          pos += width + (0.0 if rng.random() < st.no_gap_fraction else rng.uniform(*st.gap))
     # Trees in the yards / parks, poles and parked cars along each adjacent road.
-    n_trees = int(rng.integers(6, 14) if park else rng.integers(0, 5))
+    n_trees = int(rng.integers(*st.park_trees) if park else rng.integers(*st.yard_trees))
     for _ in range(n_trees):
       tx, ty = rng.uniform(x0 + 2, x1 - 2), rng.uniform(y0 + 2, y1 - 2)
       if not park:  # yards: just inside the block edge
@@ -436,19 +575,19 @@ class World:
       while pos < a1:
         c = road_c + sgn * (ROAD_HALF_M + 0.6)
         self._add_upright(add, along_x, pos, c, 0.22, 0.22, rng.uniform(5.0, 8.0), POLE,
-                          (125, 125, 128))
-        pos += rng.uniform(25, 45)
+                          st.pole)
+        pos += rng.uniform(*st.pole_spacing)
       # Street trees on the sidewalk.
       pos = a0 + rng.uniform(0, 15)
-      while pos < a1 and rng.random() < 0.6:
+      while pos < a1 and rng.random() < st.street_tree_chance:
         c = road_c + sgn * (ROAD_HALF_M + 2.2)
         tx, ty = (pos, c) if along_x else (c, pos)
         self._add_tree(add, rng, tx, ty)
-        pos += rng.uniform(12, 30)
+        pos += rng.uniform(*st.street_tree_spacing)
       # Parked cars in the parking strip (kerb side of the lane edge).
       pos = a0 + rng.uniform(0, 8)
       while pos < a1 - 5:
-        if rng.random() < 0.55:
+        if rng.random() < st.parked_car_chance:
           length, width = rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.95)
           body_h, height = rng.uniform(0.85, 1.0), rng.uniform(1.4, 1.7)
           c = road_c + sgn * (LANE_EDGE_M + 0.25 + width / 2)
@@ -480,14 +619,13 @@ class World:
       add((c - width / 2, pos - length / 2, z0), (c + width / 2, pos + length / 2, height), kind,
           color, param)
 
-  @staticmethod
-  def _add_tree(add, rng, tx, ty):
+  def _add_tree(self, add, rng, tx, ty):
     trunk_h = rng.uniform(2.2, 3.2)
     r = rng.uniform(0.12, 0.2)
-    add((tx - r, ty - r, 0.0), (tx + r, ty + r, trunk_h), TRUNK, (95, 75, 55))
+    add((tx - r, ty - r, 0.0), (tx + r, ty + r, trunk_h), TRUNK, self.style.trunk)
     w = rng.uniform(1.2, 2.2)
     add((tx - w, ty - w, trunk_h - 0.3), (tx + w, ty + w, trunk_h + rng.uniform(2.0, 4.0)), CANOPY,
-        tuple(float(v) * rng.uniform(0.75, 1.1) for v in (60, 100, 45)))
+        tuple(float(v) * rng.uniform(0.75, 1.1) for v in self.style.foliage))
 
   def boxes_near(self, xy: np.ndarray, radius: float) -> Boxes:
     """Boxes of every block touching the square of half-size `radius` around `xy` (+ extras)."""
@@ -506,17 +644,26 @@ class World:
 # ---------------------------------------------------------------------------------------------
 # Renderer.
 
-# Colour palette of the ground materials (asphalt, sidewalk, kerb, marking, 8 yard shades from
-# grass to dirt) and of the parts that replace a box's own colour (glass, sills, car glass, wheels).
+# Palette indices of the ground materials (asphalt, sidewalk, kerb, markings, 8 yard shades from
+# grass to dirt), then of the parts that replace a box's own colour (glass, sills, car glass,
+# wheels), then of the boxes' own colours.
 _YARD_SHADES = 8
-_GROUND_PALETTE = np.concatenate([
-    np.array([[82, 82, 86], [150, 146, 139], [178, 175, 168], [222, 222, 214]], np.float32),
-    (np.float32([68, 96, 44]) + np.float32([50, 8, 34]) *
-     (np.arange(_YARD_SHADES, dtype=np.float32) / (_YARD_SHADES - 1))[:, None])])
-ASPHALT, SIDEWALK, KERB, MARKING, YARD = range(5)
-_BOX_PALETTE = np.array([[48, 58, 70], [210, 205, 195], [30, 34, 40], [22, 22, 22]], np.float32)
-GLASS, SILL, CAR_GLASS, WHEEL = range(len(_GROUND_PALETTE), len(_GROUND_PALETTE) + 4)
-_BOX_COLOR0 = len(_GROUND_PALETTE) + len(_BOX_PALETTE)  # palette index of box 0's own colour
+ASPHALT, SIDEWALK, KERB, MARKING, CENTRE_MARKING, YARD = range(6)
+GLASS, SILL, CAR_GLASS, WHEEL = range(YARD + _YARD_SHADES, YARD + _YARD_SHADES + 4)
+_BOX_COLOR0 = WHEEL + 1  # palette index of box 0's own colour
+
+
+def _palette(style: Style) -> np.ndarray:
+  """f32[_BOX_COLOR0, 3] the palette entries before the boxes' own colours."""
+  shade = (np.arange(_YARD_SHADES, dtype=np.float32) / (_YARD_SHADES - 1))[:, None]
+  grass = np.array(style.grass, np.float32)
+  return np.concatenate([
+      np.array([style.asphalt, style.sidewalk, style.kerb, style.marking, style.centre_marking],
+               np.float32),
+      grass + (np.array(style.dirt, np.float32) - grass) * shade,
+      np.array([style.glass, (210, 205, 195), (30, 34, 40), (22, 22, 22)], np.float32)])
+
+
 _BOX_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7],
                        [0, 4], [1, 5], [2, 6], [3, 7]])
 _CORNER_BITS = np.array([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], np.float64)
@@ -549,6 +696,9 @@ class Renderer:
     noise_rng = np.random.default_rng([world.seed, 313])
     self.noise = noise_rng.normal(0.0, 1.6, (h + 64, w + 64, 3)).astype(np.float32)
     self.blur_sigma = 0.6 * max(w / IMAGE_SIZE[0], 0.25)
+    self.palette = _palette(world.style)
+    self.sky_horizon = np.array(world.style.sky_horizon, np.float32)
+    self.sky_zenith = np.array(world.style.sky_zenith, np.float32)
 
   # -----------------------------------------------------------------------------------------
   def render(self, cam_to_world: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -624,13 +774,13 @@ class Renderer:
     scale *= trans
     # Compose per colour plane (1-D ops; numpy is slow on [N, 3] broadcasts), sky on top.
     palette = np.ascontiguousarray(
-        np.concatenate([_GROUND_PALETTE, _BOX_PALETTE, boxes.color]).astype(np.float32).T)
+        np.concatenate([self.palette, boxes.color]).astype(np.float32).T)
     fog = np.float32(1.0) - trans
     planes = np.empty((3, w * h), np.float32)
     for c in range(3):
       np.take(palette[c], src, out=planes[c])
       planes[c] *= scale
-      planes[c] += SKY_HORIZON[c] * fog
+      planes[c] += self.sky_horizon[c] * fog
     if sky.size:
       planes[:, sky] = self._shade_sky(rays[:, sky], centre)
     out = cv2.merge([planes[c].reshape(h, w) for c in range(3)])
@@ -684,7 +834,7 @@ class Renderer:
     norm = np.sqrt(rays[0] * rays[0] + rays[1] * rays[1] + rays[2] * rays[2])
     el = rays[2] / norm
     mix = np.clip(el * np.float32(2.5), 0.0, 1.0)[None]
-    col = SKY_HORIZON[:, None] + (SKY_ZENITH - SKY_HORIZON)[:, None] * mix
+    col = self.sky_horizon[:, None] + (self.sky_zenith - self.sky_horizon)[:, None] * mix
     # Clouds on a plane 800 m up (they move very slightly with translation, like real ones).
     up = np.flatnonzero(rays[2] > 0.02 * norm)
     if up.size:
@@ -716,21 +866,22 @@ class Renderer:
     lateral = t * norm * self.pixel_angle[flat_index]
     grazing = np.maximum(-rays[2] / norm, np.float32(1e-3))
     foot = lateral / np.sqrt(np.sqrt(grazing))
-    num_levels = len(world.fine.levels)
-    level = np.clip(np.log2(np.maximum(foot * np.float32(1.0 / world.fine.texel_m), 1.0)) + 0.5,
+    fine_tile, mid_tile, coarse_tile = world.ground_tiles
+    num_levels = len(fine_tile.levels)
+    level = np.clip(np.log2(np.maximum(foot * np.float32(1.0 / fine_tile.texel_m), 1.0)) + 0.5,
                     0, num_levels - 1).astype(np.int8)
     order = np.argsort(level, kind="stable")
     bounds = np.searchsorted(level[order], np.arange(num_levels + 1))
     fine = np.empty(n, np.float32)
     mid = np.empty(n, np.float32)
-    mid_shift = int(round(math.log2(world.mid.texel_m / world.fine.texel_m)))
+    mid_shift = int(round(math.log2(mid_tile.texel_m / fine_tile.texel_m)))
     for lvl in range(num_levels):
       sel = order[bounds[lvl]:bounds[lvl + 1]]
       if sel.size:
         sx, sy = dx[sel], dy[sel]
-        fine[sel] = world.fine.sample(sx, sy, lvl, origin)
-        mid[sel] = world.mid.sample(sx, sy, lvl - mid_shift, origin)
-    coarse = world.coarse.sample(dx, dy, 0, origin)
+        fine[sel] = fine_tile.sample(sx, sy, lvl, origin)
+        mid[sel] = mid_tile.sample(sx, sy, lvl - mid_shift, origin)
+    coarse = coarse_tile.sample(dx, dy, 0, origin)
 
     # Offsets from the nearest road centre lines (line positions relative to the camera).
     adx = world.road_offsets_rel(dx, origin[0], 0)
@@ -745,17 +896,25 @@ class Renderer:
     lat = np.where(on_ns, adx, ady)
     lon = np.where(on_ns, dy + np.float32(origin[1] % 9.0), dx + np.float32(origin[0] % 9.0))
     to_x = np.where(on_ns, ady, adx) - np.float32(ROAD_HALF_M)
-    dash = lon - np.floor(lon * np.float32(1 / 9.0)) * np.float32(9.0) < 3.0
     inner = lat < LANE_EDGE_M
-    marking = seg & (
-        ((lat < 0.08) & dash & (to_x > 6.0)) |  # dashed centre line
-        ((np.abs(lat - LANE_EDGE_M) < 0.07) & (to_x > 1.0)) |  # edge lines
-        (inner & (to_x > 1.0) & (to_x < 1.5)) |  # stop lines
-        (inner & (to_x > 2.0) & (to_x < 5.0) & (lat - np.floor(lat) < 0.5)))  # zebra crossings
+    style = world.style
+    centre_line = seg & (lat < 0.08) & (to_x > 6.0)
+    if style.centre_line == "dashed":
+      centre_line &= lon - np.floor(lon * np.float32(1 / 9.0)) * np.float32(9.0) < 3.0
+    elif style.centre_line == "none":
+      centre_line[:] = False
+    marking = np.zeros(n, bool)  # the other markings (disjoint from the centre line)
+    if style.edge_lines:
+      marking |= (np.abs(lat - LANE_EDGE_M) < 0.07) & (to_x > 1.0)
+    if style.crossings:
+      marking |= inner & (to_x > 1.0) & (to_x < 1.5)  # stop lines
+      marking |= inner & (to_x > 2.0) & (to_x < 5.0) & (lat - np.floor(lat) < 0.5)  # zebras
+    marking &= seg
 
     src = np.full(n, ASPHALT, np.int32)
-    scale = np.float32(1.0) + np.float32(0.24) * fine + np.float32(0.14) * mid + \
-        np.float32(0.06) * coarse
+    contrast = style.asphalt_contrast
+    scale = np.float32(1.0) + np.float32(0.24 * contrast) * fine + \
+        np.float32(0.14 * contrast) * mid + np.float32(0.06 * contrast) * coarse
     walk = np.flatnonzero(~road & (near_d < ROAD_HALF_M + SIDEWALK_M))
     if walk.size:
       # Concrete slabs with joints every 1.25 m (joints fade once a pixel covers 5 cm).
@@ -773,10 +932,11 @@ class Renderer:
       dirt = np.clip(0.5 + 0.5 * m + 0.4 * coarse[yard], 0.0, 1.0)
       src[yard] = YARD + (dirt * np.float32(_YARD_SHADES - 1) + np.float32(0.5)).astype(np.int32)
       scale[yard] = 1.0 + np.float32(0.22) * fine[yard] + np.float32(0.12) * m
-    mark = np.flatnonzero(marking)
-    if mark.size:
-      src[mark] = MARKING
-      scale[mark] = 1.0 + np.float32(0.05) * fine[mark]
+    for mask, material in ((marking, MARKING), (centre_line, CENTRE_MARKING)):
+      mark = np.flatnonzero(mask)
+      if mark.size:
+        src[mark] = material
+        scale[mark] = 1.0 + np.float32(0.05) * fine[mark]
     scale *= np.float32(0.62 + 0.38 * max(float(world.sun[2]), 0.0))
     return src, scale
 
@@ -800,16 +960,18 @@ class Renderer:
     below_top = np.take(hi_rel[:, 2], ids) - pz  # metres under the box top
     # Facade coordinates: horizontal offset from the box corner (y on x-faces, x otherwise).
     along = np.where(ax0, py - np.take(lo_rel[:, 1], ids), px - np.take(lo_rel[:, 0], ids))
-    # Detail texture: the 16 cm tile in box coordinates (level 2 beyond 50 m against aliasing);
+    # Detail texture: the 16 cm tile (times the style's facade scale) in box coordinates (level 2
+    # beyond 50 m against aliasing);
     # a per-box offset decorrelates neighbouring boxes.
     offset = (np.arange(len(boxes), dtype=np.float32) * np.float32(37.3))
     key = along + np.take(offset, ids)
     zkey = z + np.float32(7.0) * face.astype(np.float32)
-    tex = world.mid.sample(key, zkey, 0, rotate=False)
+    facade = world.facade_tile
+    tex = facade.sample(key, zkey, 0, rotate=False)
     far = np.flatnonzero(t >= 50.0)
     if far.size:
-      tex[far] = world.mid.sample(key[far], zkey[far], 2, rotate=False)
-    scale = np.float32(1.0) + np.float32(0.12) * tex
+      tex[far] = facade.sample(key[far], zkey[far], 2, rotate=False)
+    scale = np.float32(1.0) + np.float32(0.12 * world.style.facade_contrast) * tex
     src = ids.astype(np.int32) + _BOX_COLOR0
 
     param = np.take(np.ascontiguousarray(boxes.param.T), ids, axis=1)  # [4, n]
@@ -1163,13 +1325,30 @@ def times_text(frames: int) -> str:
 
 
 def _params(name: str, frames: int, seed: int, shake: bool, exposure: bool,
-            image_size: tuple[int, int]) -> dict:
+            image_size: tuple[int, int], style: str = "default") -> dict:
   return {"generator_version": GENERATOR_VERSION, "sequence": name, "frames": int(frames),
           "seed": int(seed), "shake": bool(shake), "exposure": bool(exposure),
-          "image_size": [int(image_size[0]), int(image_size[1])]}
+          "image_size": [int(image_size[0]), int(image_size[1])], "style": str(style)}
 
 
 _PARAMS_FILE = "synthetic.json"
+
+
+def _read_params(seq_dir: str) -> dict | None:
+  """The parameters recorded in `seq_dir`, None when unreadable.
+
+  Folders written before styles existed record no style: they are the default look.
+  """
+  try:
+    with open(os.path.join(seq_dir, _PARAMS_FILE)) as f:
+      recorded = json.load(f)
+  except (OSError, ValueError):
+    return None
+  if isinstance(recorded, dict):
+    recorded.setdefault("style", "default")
+  return recorded
+
+
 # Fast lossless PNG: zlib level 1, Huffman-only with the SUB filter (~12 ms, ~0.7 MB per frame,
 # about KITTI's size; plain level 1 takes ~28 ms). The filter flag needs OpenCV >= 4.11.
 _PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
@@ -1186,10 +1365,10 @@ def _worker_init():
   cv2.setNumThreads(1)  # one core per worker (the fps figure is per core)
 
 
-def _scene(seed: int, image_size: tuple[int, int]):
-  key = (seed, tuple(image_size))
+def _scene(seed: int, image_size: tuple[int, int], style: str):
+  key = (seed, tuple(image_size), style)
   if _WORKER.get("key") != key:
-    world = World(seed)
+    world = World(seed, style)
     K = camera_matrices(image_size)["P2"][:, :3]
     _WORKER.update(key=key, world=world, renderer=Renderer(world, K, image_size), traj={})
   return _WORKER["renderer"]
@@ -1202,7 +1381,7 @@ def render_frames(task: dict) -> tuple[str, int, float]:
   per-core speed whatever else shares the machine.
   """
   p = task["params"]
-  renderer = _scene(p["seed"], tuple(p["image_size"]))
+  renderer = _scene(p["seed"], tuple(p["image_size"]), p["style"])
   tkey = (p["sequence"], p["frames"], p["shake"], p["exposure"])
   if tkey not in _WORKER["traj"]:
     traj = make_trajectory(renderer.world, p["sequence"], p["frames"], p["seed"], shake=p["shake"],
@@ -1229,10 +1408,8 @@ def render_image(renderer: Renderer, cam2_to_world: np.ndarray, gain: float, see
 
 def _is_complete(seq_dir: str, poses_path: str, params: dict) -> bool | dict:
   """True when `seq_dir` is complete with `params`; the recorded params when they differ."""
-  try:
-    with open(os.path.join(seq_dir, _PARAMS_FILE)) as f:
-      recorded = json.load(f)
-  except (OSError, ValueError):
+  recorded = _read_params(seq_dir)
+  if recorded is None:
     return False
   if not os.path.isfile(os.path.join(seq_dir, _MARKER)) or not os.path.isfile(poses_path):
     return False
@@ -1241,15 +1418,17 @@ def _is_complete(seq_dir: str, poses_path: str, params: dict) -> bool | dict:
 
 def generate(out_dir: str, sequences=SEQUENCES, frames: int | None = None, seed: int = 0,
              workers: int = 2, progress: bool = True, *, shake: bool = False,
-             exposure: bool = False, overwrite: bool = False,
+             exposure: bool = False, overwrite: bool = False, style: str = "default",
              _image_size: tuple[int, int] = IMAGE_SIZE) -> dict:
   """Writes the synthetic KITTI-layout root `out_dir`; returns a summary dict.
 
-  `frames` None keeps `DEFAULT_FRAMES` per sequence. Complete sequences generated with the same
+  `frames` None keeps `DEFAULT_FRAMES` per sequence. `style` names the look (a `STYLES` preset);
+  it changes the images only, not the poses. Complete sequences generated with the same
   parameters are skipped; a complete sequence with different parameters is an error unless
   `overwrite`. An interrupted sequence lives in ``sequences/.NN.partial`` (invisible to the
   reader) and resumes from its finished frames. `_image_size` is for tests only.
   """
+  get_style(style)  # unknown names fail before anything is written
   sequences = [str(s) for s in sequences]
   for name in sequences:
     if name not in REGIONS:
@@ -1264,7 +1443,7 @@ def generate(out_dir: str, sequences=SEQUENCES, frames: int | None = None, seed:
     n = int(frames if frames else DEFAULT_FRAMES[name])
     if n < 2:
       raise ValueError(f"frames: expected >= 2 per sequence, got {n}")
-    params = _params(name, n, seed, shake, exposure, _image_size)
+    params = _params(name, n, seed, shake, exposure, _image_size, style)
     final = os.path.join(seq_root, name)
     state = _is_complete(final, os.path.join(pose_root, f"{name}.txt"), params)
     if state is True:
@@ -1278,11 +1457,7 @@ def generate(out_dir: str, sequences=SEQUENCES, frames: int | None = None, seed:
       raise ValueError(f"{final}: exists and was not written by data_prep.synthetic (no "
                        f"{_PARAMS_FILE}); refusing to replace it; use another --out")
     partial = os.path.join(seq_root, f".{name}.partial")
-    try:
-      with open(os.path.join(partial, _PARAMS_FILE)) as f:
-        reuse = json.load(f) == params
-    except (OSError, ValueError):
-      reuse = False
+    reuse = _read_params(partial) == params
     if not reuse:
       shutil.rmtree(partial, ignore_errors=True)
       os.makedirs(os.path.join(partial, "image_2"))
@@ -1342,7 +1517,7 @@ def _finalise(job: dict, pose_root: str, seed: int, shake: bool, exposure: bool,
   pngs = [f for f in os.listdir(os.path.join(partial, "image_2")) if f.endswith(".png")]
   if len(pngs) != n:
     raise RuntimeError(f"{partial}: {len(pngs)} frames rendered, expected {n}")
-  traj = make_trajectory(World(seed), name, n, seed, shake=shake, exposure=exposure)
+  traj = make_trajectory(World(seed), name, n, seed, shake=shake, exposure=exposure)  # any style
   _, cam0 = cam_poses(traj, image_size)
   kitti_layout.write_atomic(os.path.join(partial, "calib.txt"), calib_text(image_size))
   kitti_layout.write_atomic(os.path.join(partial, "times.txt"), times_text(n))
@@ -1357,10 +1532,11 @@ def _finalise(job: dict, pose_root: str, seed: int, shake: bool, exposure: bool,
 # CLI.
 
 
-def benchmark(frames: int = 20, seed: int = 0, image_size: tuple[int, int] = IMAGE_SIZE) -> dict:
+def benchmark(frames: int = 20, seed: int = 0, image_size: tuple[int, int] = IMAGE_SIZE,
+              style: str = "default") -> dict:
   """Renders `frames` frames of sequence 00 on this core (single-threaded OpenCV); timings."""
   cv2.setNumThreads(1)
-  world = World(seed)
+  world = World(seed, style)
   renderer = Renderer(world, camera_matrices(image_size)["P2"][:, :3], image_size)
   traj = make_trajectory(world, "00", max(frames, 2), seed)
   cam2, _ = cam_poses(traj, image_size)
@@ -1395,6 +1571,9 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--workers", type=int, default=2)
   parser.add_argument("--shake", action="store_true", help="NCLT-like pitch/roll vibration")
   parser.add_argument("--exposure", action="store_true", help="frame-to-frame exposure gain changes")
+  parser.add_argument("--style", default="default", choices=sorted(STYLES), metavar="NAME",
+                      help=f"look of the world, one of {', '.join(sorted(STYLES))} (default: "
+                      "default); the poses do not depend on it")
   parser.add_argument("--overwrite", action="store_true",
                       help="regenerate sequences recorded with other parameters")
   parser.add_argument("--benchmark", type=int, default=0, metavar="N",
@@ -1405,7 +1584,7 @@ def main(argv: list[str] | None = None) -> int:
   if not args.benchmark and not args.out:
     parser.error("--out is required (or --benchmark N)")
   if args.benchmark:
-    stats = benchmark(args.benchmark, args.seed, args.image_size)
+    stats = benchmark(args.benchmark, args.seed, args.image_size, args.style)
     print(f"benchmark {args.image_size[0]}x{args.image_size[1]}: render {stats['render_ms']:.1f} ms "
           f"+ png {stats['png_ms']:.1f} ms CPU per frame = {stats['fps_per_core']:.1f} frames/s per "
           f"core (CPU time; {stats['fps_wall']:.1f} frames/s wall on this machine)")
@@ -1413,7 +1592,7 @@ def main(argv: list[str] | None = None) -> int:
   names = [s.strip() for s in args.sequences.split(",") if s.strip()]
   summary = generate(args.out, names, args.frames or None, args.seed, args.workers,
                      progress=not args.no_progress, shake=args.shake, exposure=args.exposure,
-                     overwrite=args.overwrite, _image_size=args.image_size)
+                     overwrite=args.overwrite, style=args.style, _image_size=args.image_size)
   print(f"synthetic KITTI root {args.out}: generated {summary['generated'] or 'nothing'}, "
         f"skipped (complete) {summary['skipped'] or 'none'}; {summary['frames_rendered']} frames "
         f"in {summary['wall_s']:.1f} s = {summary['fps_wall']:.1f} frames/s wall, "

@@ -382,3 +382,112 @@ def test_cli_with_two_workers(tmp_path):
   bad = subprocess.run([sys.executable, "-m", "data_prep.synthetic", "--out", out, "--sequences",
                         "42"], capture_output=True, text=True, env=env, timeout=120)
   assert bad.returncode != 0 and "unknown synthetic sequence '42'" in bad.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# Styles: other looks of the same city (held-out worlds), same poses.
+
+TINY = (155, 47)
+
+
+def _read_root(root, name):
+  """(images u8[N, H, W, 3], {file name: bytes} of poses, calib, times, params dict)."""
+  seq = kl.load_sequence(root, name, require_poses=True, check_images=True)
+  images = np.stack([kl.load_image_rgb(p) for p in seq.image_paths])
+  files = {}
+  for rel in (f"poses/{name}.txt", f"sequences/{name}/calib.txt", f"sequences/{name}/times.txt"):
+    with open(os.path.join(root, rel), "rb") as f:
+      files[rel] = f.read()
+  with open(os.path.join(root, "sequences", name, "synthetic.json")) as f:
+    params = json.load(f)
+  return images, files, params
+
+
+def test_styles_change_the_images_not_the_poses(tmp_path):
+  roots = {}
+  for label, kwargs in (("implicit", {}), ("default", {"style": "default"}),
+                        ("suburb", {"style": "suburb"}), ("industrial", {"style": "industrial"})):
+    roots[label] = str(tmp_path / label)
+    S.generate(roots[label], ["06"], frames=3, workers=1, progress=False, _image_size=TINY,
+               **kwargs)
+  implicit, files, params = _read_root(roots["implicit"], "06")
+  default, default_files, default_params = _read_root(roots["default"], "06")
+  np.testing.assert_array_equal(default, implicit)  # the default look is the look without style
+  assert default_files == files and default_params == params and params["style"] == "default"
+  for style in ("suburb", "industrial"):
+    images, style_files, style_params = _read_root(roots[style], "06")
+    assert np.abs(images.astype(int) - implicit).mean() > 8, style  # another look
+    assert style_files == files, style  # byte-identical poses, calib and times
+    assert style_params == dict(params, style=style)  # only the recorded style differs
+
+
+def test_style_presets_render_their_look(world):
+  """Same pose in each style: the markings follow the style (industrial: solid yellow centre line;
+  suburb: no centre or edge line) and the whole image changes."""
+  assert sorted(S.STYLES) == ["default", "industrial", "suburb"]
+  assert S.World(0).style == S.STYLES["default"] == S.Style()
+  spot = _lane_spot(world)
+  cam_to_city, _ = _camera(spot)
+  K = S.camera_matrices()["P2"][:, :3]
+  rgb = {s: S.Renderer(S.World(0, s), K, S.IMAGE_SIZE).render(cam_to_city) for s in S.STYLES}
+  for z in (8.0, 14.0):  # ground rows (checked unobstructed) on the centre and the edge line
+    v = int(round(CY + S.FY * H_CAM / z))
+    z_row = H_CAM * S.FY / (v - CY)
+    u_centre, u_edge = (int(round(CX + FX * lat / z_row)) for lat in (-S.LANE_OFFSET_M, 1.75))
+    def spot_rgb(style, u):  # mean linear RGB of 5 pixels inside the 14-16 cm wide line
+      image, aux = rgb[style]
+      assert (aux["obj"][v, u - 2:u + 3] == -1).all(), style
+      return image[v, u - 2:u + 3].mean(axis=0)
+
+    r, g, b = spot_rgb("industrial", u_centre)
+    assert r > b + 80 and g > b + 60, (z, r, g, b)  # solid yellow: no dash gaps
+    assert spot_rgb("industrial", u_edge).mean() > 150
+    assert spot_rgb("suburb", u_centre).mean() < 130 and spot_rgb("suburb", u_edge).mean() < 130
+  # Another look everywhere, not only on the road.
+  for style in ("suburb", "industrial"):
+    assert np.abs(rgb[style][0] - rgb["default"][0]).mean() > 10, style
+
+
+def test_unknown_style_is_a_clear_error(tmp_path, capsys):
+  out = str(tmp_path / "root")
+  with pytest.raises(ValueError, match=r"unknown synthetic style 'city'; known: \['default', "
+                     r"'industrial', 'suburb'\]"):
+    S.generate(out, ["00"], frames=2, workers=1, progress=False, style="city")
+  assert not os.path.exists(out)  # nothing written
+  with pytest.raises(ValueError, match="unknown synthetic style"):
+    S.World(0, "city")
+  with pytest.raises(SystemExit) as exc:
+    S.main(["--out", out, "--style", "city"])
+  assert exc.value.code == 2
+  err = capsys.readouterr().err
+  assert "--style" in err and "'city'" in err and "default" in err and "suburb" in err
+
+
+def test_style_is_part_of_the_recorded_parameters(tmp_path):
+  args = ("00", 3, 0, False, False, TINY)
+  assert S._params(*args) == S._params(*args, "default")
+  assert S._params(*args, "suburb") != S._params(*args, "industrial") != S._params(*args)
+  out = str(tmp_path)
+  S.generate(out, ["08"], frames=3, workers=1, progress=False, style="suburb", _image_size=TINY)
+  again = S.generate(out, ["08"], frames=3, workers=1, progress=False, style="suburb",
+                     _image_size=TINY)
+  assert again["skipped"] == ["08"]
+  # A folder of another style is not complete for this one.
+  with pytest.raises(ValueError, match=r"already generated with .*'style': 'suburb'"):
+    S.generate(out, ["08"], frames=3, workers=1, progress=False, _image_size=TINY)
+  S.generate(out, ["08"], frames=3, workers=1, progress=False, overwrite=True, _image_size=TINY)
+
+  # Folders written before styles existed record no style: they are the default look, complete.
+  path = os.path.join(out, "sequences", "08", "synthetic.json")
+  with open(path) as f:
+    legacy = json.load(f)
+  assert legacy.pop("style") == "default"
+  with open(path, "w") as f:
+    json.dump(legacy, f)
+  assert S._is_complete(os.path.dirname(path), os.path.join(out, "poses", "08.txt"),
+                        S._params("08", 3, 0, False, False, TINY)) is True
+  skipped = S.generate(out, ["08"], frames=3, workers=1, progress=False, _image_size=TINY)
+  assert skipped["skipped"] == ["08"] and skipped["frames_rendered"] == 0
+  with pytest.raises(ValueError, match=r"already generated with .*'style': 'default'"):
+    S.generate(out, ["08"], frames=3, workers=1, progress=False, style="industrial",
+               _image_size=TINY)
