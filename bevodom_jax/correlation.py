@@ -3,7 +3,7 @@
     corr[b, x, y, (dx + r) (2r + 1) + (dy + r)] = sum_c f1[b, x, y, c] f2[b, x + dx, y + dy, c]
 
 with f1 = frame t, f2 = frame t+1, zero where (x + dx, y + dy) leaves the map (the authors'
-`SpatialCorrelationSampler`, REFERENCE.md §4); unnormalised (the model may divide by C).
+`SpatialCorrelationSampler`, docs/reference.md §4); unnormalised (the model may divide by C).
 
 Sign (ego x forward): when the car moves forward by k cells, static content appears k cells nearer
 in frame t+1, f2[x - k] = f1[x], so the peak is at dx = -k (DESIGN.md, correlation).

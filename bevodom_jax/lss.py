@@ -17,7 +17,7 @@ Splat implementations, selected by `LSSConfig.splat`, give the same result:
   depends on the row) -- sum each column's rows first, one [D, h] x [h, C] matmul per column,
   then segment_sum D w column points instead of D h w. Checked in the graph
   (`row_invariant_cells`); otherwise `lax.cond` takes the "matmul" splat. Exact either way.
-- "cumsum": LSS's "QuickCumsum" (LSS src/tools.py, REFERENCE.md §2.3), the PyTorch baseline: sort
+- "cumsum": LSS's "QuickCumsum" (src/tools.py, docs/reference.md §2.3), the PyTorch baseline: sort
   the lifted points of the whole batch by (image, cell), cumsum, keep the last point of each run
   and take differences of the kept prefix sums; backward = each point gets its cell's gradient
   (LSS's custom autograd). Float32 prefix sums over B D h w points: differences lose ~1e-6 of the

@@ -1,6 +1,6 @@
 """Training-pair candidates and sampling, evaluation pairs (NumPy, host side).
 
-The authors' rule (REFERENCE.md §6): for every frame i, a list of frames within the distance band
+The authors' rule (docs/reference.md §6): per frame i, a list of frames within the distance band
 ("nearby") and a list of large-rotation frames; idx1 is drawn over frames that have a candidate,
 idx2 from the rotation list with probability p when both lists are non-empty, else from whichever
 is non-empty. Their pickled lists are not released, so they are rebuilt here from the planar GT.
@@ -69,7 +69,7 @@ def train_pair_candidates(ego_3dof: np.ndarray, *, min_dist: float, max_dist: fl
 
 def sample_train_pairs(near: list[np.ndarray], rot: list[np.ndarray], rotation_prob: float,
                        rng: np.random.Generator, num: int) -> np.ndarray:
-  """i64[num, 2] (idx1, idx2) pairs by the authors' rule (REFERENCE.md §6).
+  """i64[num, 2] (idx1, idx2) pairs by the authors' rule (docs/reference.md §6).
 
   idx1 is uniform over the frames with at least one candidate (the authors resample idx1 when
   both lists are empty, which gives the same distribution); idx2 comes from `rot[idx1]` with
