@@ -14,13 +14,13 @@ are the inputs and outputs of the function, each touched once.
 
 Kernel variants (lift-splat `LSSConfig.splat`, correlation `impl=`) are parity-checked against the
 NumPy twins in `bevodom_jax/reference/` before they are timed; a variant that fails is reported and
-not timed. Model stages are built from the same submodules and variables as `BEVOdom`, and their
-composition is checked against the full model (`check_stage_composition`).
+not timed. Model stages are `BEVOdom`'s own stage methods (encode, to_bev, correlate, decode,
+which its `__call__` composes) on their parts of the model's variables, and their composition is
+checked against the full model (`check_stage_composition`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
@@ -127,24 +127,6 @@ def compile_aot(fn: Callable, *args, jitted: bool = False, taken_branch: bool = 
                     memory_numbers(compiled), all_branches)
 
 
-@contextlib.contextmanager
-def _columns_splat_without_cond():
-  """Traces the "columns" splat as its fast branch alone (caches cleared around it)."""
-  original = lss._splat_columns
-
-  def fast_branch(depth_probs, context, ids, num_cells):
-    _, column_ids = lss.row_invariant_cells(ids, num_cells)
-    return lss._splat_by_columns(depth_probs, context, ids, column_ids, num_cells)
-
-  jax.clear_caches()  # no cached trace of `fn` may be reused, in either direction
-  lss._splat_columns = fast_branch
-  try:
-    yield
-  finally:
-    lss._splat_columns = original
-    jax.clear_caches()
-
-
 def columns_fast_branch_flops(fn: Callable, *args, jitted: bool = False,
                               **jit_kwargs) -> float | None:
   """FLOPs of `fn(*args)` with the "columns" splat's fast branch alone.
@@ -154,7 +136,7 @@ def columns_fast_branch_flops(fn: Callable, *args, jitted: bool = False,
   shape). This lowers the program with the fast branch in place of the cond and takes the HLO
   cost analysis of the lowering (within 1 % of the compiled one on the "matmul" splat).
   """
-  with _columns_splat_without_cond():
+  with lss.columns_fast_branch_only():
     wrapped = fn if jitted else jax.jit(fn, **jit_kwargs)
     try:
       cost = wrapped.lower(*args).cost_analysis()
@@ -399,7 +381,7 @@ def bench_lift_splat(lss_cfg, image_hw, stride, *, num_images, channels, halo, b
   """
   probs, context, K, cam_to_ego = (jnp.asarray(x) for x in lift_splat_inputs(
       lss_cfg, image_hw, stride, num_images, channels))
-  _, _, win_x, win_y = lss._window(lss_cfg, halo)
+  _, _, win_x, win_y = lss.bev_window(lss_cfg, halo)
   cotangent = jnp.asarray(np.random.default_rng(3).standard_normal(
       (num_images, win_x, win_y, channels)).astype(np.float32))
   h, w = geometry.feature_hw(image_hw, stride)
@@ -520,70 +502,54 @@ def fastest_variant(rows: list[dict], kernel: str, mode: str = "fwd+bwd",
 # Model stages.
 
 
-def _variables_of(variables, name):
-  out = {"params": variables["params"][name]}
-  if name in variables.get("batch_stats", {}):
-    out["batch_stats"] = variables["batch_stats"][name]
-  return out
+# Benchmark stage -> the `BEVOdom` stage method it runs (`BEVOdom.__call__` composes them).
+MODEL_STAGES = {"encoder": "encode", "lift_splat": "to_bev", "correlation": "correlate",
+                "decoder": "decode"}
+
+
+def stage_variables(variables, stage: str) -> dict:
+  """The part of the model's variables that benchmark stage `stage` reads (its arguments)."""
+  from bevodom_jax import models
+
+  return models.stage_variables(variables, MODEL_STAGES[stage])
 
 
 def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *,
                  corr_impl: str | None = None) -> dict[str, Callable]:
-  """The inference stages of `BEVOdom`, built from the same submodules (same names, arguments).
+  """The inference stages of `BEVOdom`: its own stage methods (`model.apply(..., method=)`), so
+  the chain is the model's wiring, for either encoder family.
 
-  Returns {name: fn(variables_or_none, *inputs)}:
-    backbone_fpn(v, frames f32[2B, H, W, 3]) -> features f32[2B, h, w, 4F]
-    depth_heads(v, features, K2, cam_to_ego2) -> (depth_probs f32[2B, h, w, D], context)
-    lift_splat(None, depth_probs, context, K2, cam_to_ego2) -> bev f32[2B, X', Y', C]
-    correlation(None, bev) -> corr f32[B, X, Y, K] (after the optional / C)
+  Returns {name: fn(v, *inputs)}, `v` = `stage_variables(variables, name)` (that stage's part of
+  the full model's variables; {} for the correlation):
+    encoder(v, frames f32[2B, H, W, 3], K2, cam_to_ego2) -> (depth_probs f32[2B, h, w, D],
+      context f32[2B, h, w, C]): the image network and the depth distribution
+    lift_splat(v, depth_probs, context, K2, cam_to_ego2) -> bev f32[2B, X', Y', C]: lift-splat,
+      the optional BEV conv + norm and feature normalisation
+    correlation(v, bev) -> corr f32[B, X, Y, K] (after the optional / C), form `corr_impl`
     decoder(v, corr) -> pose
-  `v` is the full model's variables (each stage takes its own subtree).
   """
-  from bevodom_jax.models import (DepthNet, PoseDecoder, ResNet, SecondFPN, compute_dtype)
+  from bevodom_jax import models
 
-  enc, dec = model_cfg.encoder, model_cfg.decoder
-  dtype = compute_dtype(model_cfg.dtype)
-  backbone = ResNet(enc.backbone, enc.base_width, dtype=dtype)
-  neck = SecondFPN(image_hw, enc.fpn_channels, enc.output_stride, dtype=dtype)
-  depth_net = DepthNet(image_hw, model_cfg.lss.num_depth_bins, model_cfg.lss.context_channels,
-                       enc.depth_net_channels, enc.num_depth_blocks, enc.use_aspp,
-                       enc.aspp_dropout, enc.dcn, enc.dcn_groups, enc.use_camera_se, dtype=dtype)
-  decoder = PoseDecoder(dec.conv_channels, dec.conv_strides, dec.use_batchnorm,
-                        dec.input_batchnorm, dec.mlp_width, dec.head_width, dec.max_dist_m,
-                        dtype=dtype)
-  max_shift = model_cfg.correlation.max_shift
-  halo = max_shift if model_cfg.correlation.halo else 0
+  model = models.build_model(model_cfg)
+  image_hw = tuple(image_hw)
 
-  def backbone_fpn(variables, frames):
-    levels = backbone.apply(_variables_of(variables, "backbone"), frames.astype(dtype),
-                            train=False)
-    return neck.apply(_variables_of(variables, "neck"), levels, train=False)
+  def encoder(variables, frames, K2, cam_to_ego2):
+    return model.apply(variables, frames, K2, cam_to_ego2, train=False, method="encode")
 
-  def depth_heads(variables, features, K2, cam_to_ego2):
-    logits, context = depth_net.apply(_variables_of(variables, "depth_net"), features, K2,
-                                      cam_to_ego2, train=False)
-    depth_probs = lss.depth_distribution(logits, K2, cam_to_ego2, image_hw=image_hw,
-                                         stride=enc.output_stride, lss_cfg=model_cfg.lss)
-    return depth_probs, context.astype(jnp.float32)
+  def lift_splat(variables, depth_probs, context, K2, cam_to_ego2):
+    bev, _ = model.apply(variables, depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,
+                         train=False, method="to_bev")
+    return bev
 
-  def lift_splat(_, depth_probs, context, K2, cam_to_ego2):
-    return lss.lift_splat(depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,
-                          stride=enc.output_stride, lss_cfg=model_cfg.lss, halo=halo)
+  def correlation(variables, bev):
+    corr, _ = model.apply(variables, bev, impl=corr_impl, method="correlate")
+    return corr
 
-  def correlation(_, bev):
-    bev = bev.reshape(bev.shape[0] // 2, 2, *bev.shape[1:])  # [B, 2, X', Y', C]
-    kwargs = {} if corr_impl is None else {"impl": corr_impl}
-    if model_cfg.correlation.halo:
-      corr = correlation_lib.halo_correlation(bev[:, 0], bev[:, 1], max_shift, **kwargs)
-    else:
-      corr = correlation_lib.local_correlation(bev[:, 0], bev[:, 1], max_shift, **kwargs)
-    return corr / bev.shape[-1] if model_cfg.correlation.normalize else corr
+  def decoder(variables, corr):
+    return model.apply(variables, corr, train=False, method="decode")
 
-  def decode(variables, corr):
-    return decoder.apply(_variables_of(variables, "decoder"), corr, train=False)
-
-  return {"backbone_fpn": backbone_fpn, "depth_heads": depth_heads, "lift_splat": lift_splat,
-          "correlation": correlation, "decoder": decode}
+  return {"encoder": encoder, "lift_splat": lift_splat, "correlation": correlation,
+          "decoder": decoder}
 
 
 def model_inputs(data_cfg: config_lib.DataConfig, pairs: int, *, seed: int = 0):
@@ -603,30 +569,27 @@ def columns_fast_path(model_cfg: config_lib.ModelConfig, image_hw, K, cam_to_ego
   halo = model_cfg.correlation.max_shift if model_cfg.correlation.halo else 0
   ids = lss.bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=model_cfg.encoder.output_stride,
                          lss_cfg=lss_cfg, halo=halo)
-  _, _, win_x, win_y = lss._window(lss_cfg, halo)
+  _, _, win_x, win_y = lss.bev_window(lss_cfg, halo)
   return bool(lss.row_invariant_cells(ids, win_x * win_y)[0])
 
 
 def run_stages(stages, variables, images, K, cam_to_ego):
-  """Runs the stage chain (each stage jitted on its own); returns {stage: (inputs, output)}."""
+  """Runs the stage chain (each stage jitted on its own, on its own part of `variables`);
+  returns {stage: (inputs, output)}, inputs[0] being that part."""
   batch = images.shape[0]
   frames = images.reshape(batch * 2, *images.shape[2:])  # [2B, H, W, 3], row 2b + t
   K2, cam_to_ego2 = jnp.repeat(K, 2, axis=0), jnp.repeat(cam_to_ego, 2, axis=0)
   chain = {}
-  inputs = (variables, frames)
-  features = jax.jit(stages["backbone_fpn"])(*inputs)
-  chain["backbone_fpn"] = (inputs, features)
-  inputs = (variables, features, K2, cam_to_ego2)
-  probs, context = jax.jit(stages["depth_heads"])(*inputs)
-  chain["depth_heads"] = (inputs, (probs, context))
-  inputs = (None, probs, context, K2, cam_to_ego2)
-  bev = jax.jit(stages["lift_splat"])(*inputs)
-  chain["lift_splat"] = (inputs, bev)
-  inputs = (None, bev)
-  corr = jax.jit(stages["correlation"])(*inputs)
-  chain["correlation"] = (inputs, corr)
-  inputs = (variables, corr)
-  chain["decoder"] = (inputs, jax.jit(stages["decoder"])(*inputs))
+
+  def run(name, *args):
+    inputs = (stage_variables(variables, name),) + args
+    chain[name] = (inputs, jax.jit(stages[name])(*inputs))
+    return chain[name][1]
+
+  probs, context = run("encoder", frames, K2, cam_to_ego2)
+  bev = run("lift_splat", probs, context, K2, cam_to_ego2)
+  corr = run("correlation", bev)
+  run("decoder", corr)
   return chain
 
 
@@ -660,19 +623,14 @@ def check_stage_composition(model, model_cfg, variables, images, K, cam_to_ego, 
 
 def bench_stages(chain: dict, stages: dict, *, budget_s: float,
                  taken_branch: bool = False) -> list[dict]:
-  """Times each stage on the inputs the chain fed it (`taken_branch`: see `compile_aot`)."""
+  """Times each stage on the inputs the chain fed it (`taken_branch`: see `compile_aot`; only the
+  lift_splat stage holds the splat). A stage's variables are its arguments (their bytes count)."""
   rows = []
-  for name in ("backbone_fpn", "depth_heads", "lift_splat", "correlation", "decoder"):
+  for name in MODEL_STAGES:
     inputs, _ = chain[name]
-    fn = stages[name]
-    if inputs[0] is None:  # no variables: keep `None` out of the compiled signature
-      inner = lambda *a, fn=fn: fn(None, *a)
-      rows.append(dict(benchmark_fn(f"stage {name}", inner, inputs[1:], budget_s=budget_s,
-                                    taken_branch=taken_branch and name == "lift_splat"),
-                       kernel="stage", variant=name))
-    else:
-      rows.append(dict(benchmark_fn(f"stage {name}", fn, inputs, budget_s=budget_s),
-                       kernel="stage", variant=name))
+    rows.append(dict(benchmark_fn(f"stage {name}", stages[name], inputs, budget_s=budget_s,
+                                  taken_branch=taken_branch and name == "lift_splat"),
+                     kernel="stage", variant=name))
   return rows
 
 
@@ -1080,8 +1038,8 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                   "goal": "<= 2", "met": ratio <= 2.0})
   cpu = results["machine"]["backend"] == "cpu"
   for stage in results.get("stages", []):
-    if stage["variant"] == "backbone_fpn" and stage.get("fraction_of_gemm") is not None:
-      out.append({"name": f"backbone + FPN forward ({results['config']}) FLOP/s / GEMM FLOP/s",
+    if stage["variant"] == "encoder" and stage.get("fraction_of_gemm") is not None:
+      out.append({"name": f"image encoder forward ({results['config']}) FLOP/s / GEMM FLOP/s",
                   "value": stage["fraction_of_gemm"], "goal": ">= 0.8 (CPU)",
                   "met": stage["fraction_of_gemm"] >= 0.8 if cpu else None})
   for row in results.get("train", [])[:1]:

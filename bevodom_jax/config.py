@@ -30,7 +30,10 @@ class DataConfig:
   # Frames per synthetic sequence; 0 keeps the generator's per-sequence defaults.
   synthetic_frames: int = 0
   synthetic_seed: int = 0
-  # Network input size (H, W); images are resized to it and K follows (REFERENCE.md §1.1).
+  # Look of the synthetic world (`data_prep.synthetic` styles: palettes, textures, densities,
+  # markings); another style is a held-out world of another look.
+  synthetic_style: str = "default"
+  # Network input size (H, W); images are resized to it and K follows (docs/reference.md §1.1).
   image_hw: tuple[int, int] = (384, 1216)
   # Training pairs: (i, j) with GT ego distance in [min, max] metres.
   pair_min_dist_m: float = 0.0
@@ -38,7 +41,7 @@ class DataConfig:
   # "both": j before or after i (the authors' "_bi" lists); "forward": j after i only, the
   # direction of the test pairs (CPU presets: the sign of the motion need not be learned first).
   pair_direction: str = "both"
-  # Probability of drawing j from the large-rotation list (REFERENCE.md §6: 0.5 DW KITTI, 0.7 v2).
+  # Chance of drawing j from the large-rotation list (docs/reference.md §6: 0.5 DW KITTI, 0.7 v2).
   rotation_prob: float = 0.5
   # A pair is "large rotation" when its |yaw| lies in this band (degrees).
   rotation_min_deg: float = 15.0
@@ -56,12 +59,16 @@ class DataConfig:
 class EncoderConfig:
   """ResNet + SECOND-FPN + DepthNet (camera MLP/SE, depth and context heads)."""
 
-  backbone: str = "resnet50"  # resnet18 | resnet34 | resnet50
+  # resnet18 | resnet34 | resnet50 | compact. "compact" (models/compact.py; CPU presets) replaces
+  # ResNet + FPN + DepthNet by a stride-8 stem + 3 BasicBlocks + a 1x1 depth/context head.
+  backbone: str = "resnet50"
+  # Stem of the compact encoder: "patch4" (4 x 4 patches, one dense layer) or "conv5".
+  compact_stem: str = "patch4"
   # Width of the first ResNet stage (64 in torchvision); smaller for CPU presets.
   base_width: int = 64
   # Channels of each of the 4 FPN levels; concatenated -> 4 x fpn_channels at the output stride.
   fpn_channels: int = 128
-  output_stride: int = 16  # 16 (paper), 8 or 4 (REFERENCE.md §2.1)
+  output_stride: int = 16  # 16 (paper), 8 or 4 (docs/reference.md §2.1)
   depth_net_channels: int = 512
   num_depth_blocks: int = 3  # BasicBlocks in the depth branch
   use_aspp: bool = True
@@ -114,8 +121,13 @@ class CorrelationConfig:
   # True: pool the crop with an r-cell halo, correlate, keep the centre (no zero-padding artefacts
   # at the crop border; BEV-ODOM2 style). False: zero padding at the crop border (v1 paper).
   halo: bool = True
-  # Divide by C (a deviation from the authors' unnormalised op, REFERENCE.md §4 scale note).
+  # Divide by C (a deviation from the authors' unnormalised op, docs/reference.md §4 scale note).
   normalize: bool = True
+  # Channels of one 3x3 conv + norm applied to each BEV map before correlating; 0: none (paper).
+  bev_conv_channels: int = 0
+  # Per-cell feature normalisation before correlating: "none" (paper), "l2" (cosine correlation;
+  # cells with no feature stay 0).
+  feature_norm: str = "none"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +143,14 @@ class DecoderConfig:
   mlp_width: int = 512
   head_width: int = 64
   max_dist_m: float = 4.0  # translation = tanh(.) * max_dist_m; keep > pair_max_dist_m
+  # Start the rotation head at the identity (cos, sin) ~ (1, 0): small last-layer weights and a
+  # bias of (1, 0). With the default init the first yaw is random, and the L1 rotation loss
+  # has a local minimum at 180 deg (|sin| is V-shaped there), where GroupNorm-decoder runs got
+  # stuck (DESIGN.md, "Learning on CPU"). False: the authors' default init.
+  identity_rotation_init: bool = False
+  # > 0: the decoder reads softmax(corr / T) over the shifts of each cell (a per-cell matching
+  # distribution, what the flow loss supervises) instead of the raw correlation. 0: raw (paper).
+  input_softmax_temperature: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,13 +161,26 @@ class ModelConfig:
   decoder: DecoderConfig = DecoderConfig()
   # Compute dtype of convolutions/matmuls ("float32" or "bfloat16"); params stay float32.
   dtype: str = "float32"
+  # Normalisation layers of the encoder, the BEV conv and the decoder: "batch" (paper) or "group"
+  # (GroupNorm, 8 groups; per example).
+  norm: str = "batch"
 
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-  # "relative": L1(R_pred^T R_gt - I) (authors' code); "absolute": L1(R_pred - R_gt) (paper eq. 5).
+  # "relative": L1(R_pred^T R_gt - I) (authors' code); "absolute": L1(R_pred - R_gt) (paper eq. 4).
   rotation_form: str = "relative"
   rotation_weight: float = 10.0  # alpha
+  # Dense supervision of the correlation volume from the GT pose (not in BEV-ODOM v1; DESIGN.md
+  # "Dense correlation supervision"): per crop cell, cross-entropy of softmax(corr / temperature)
+  # over the (2r + 1)^2 shifts against the bilinear weights of the cell's GT shift, plus
+  # `flow_epe_weight` x the end-point error of its soft-argmax (cells). 0: off (paper).
+  flow_weight: float = 0.0
+  flow_temperature: float = 0.1
+  flow_epe_weight: float = 0.0
+  # Linear ramp of the flow weight to `flow_weight_end` over `flow_anneal_steps` (0: constant).
+  flow_weight_end: float = 0.0
+  flow_anneal_steps: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,7 +188,7 @@ class TrainConfig:
   steps: int = 100_000
   batch_size: int = 16  # global, in pairs
   learning_rate: float = 1e-4
-  weight_decay: float = 1e-4  # coupled L2: add_decayed_weights then adam (REFERENCE.md §6)
+  weight_decay: float = 1e-4  # coupled L2: add_decayed_weights then adam (docs/reference.md §6)
   # Exponential decay: lr * lr_decay ** (step / lr_decay_steps) (authors: 0.95 per epoch).
   lr_decay: float = 0.95
   lr_decay_steps: int = 1000
@@ -187,7 +220,7 @@ class EvalConfig:
   batch_size: int = 8
   # Also run the classical OpenCV baseline and the mean-motion predictor.
   baselines: bool = True
-  # Scale drift segments: consecutive stretches of this much GT path (paper eq. 6; our choice).
+  # Scale drift segments: consecutive stretches of this much GT path (paper eq. 5; our choice).
   scale_segment_m: float = 10.0
 
 
@@ -270,8 +303,16 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "config") -> Any:
   return cls(**kwargs)
 
 
+# Alternative spellings of keys: the loss options are also reachable as `train.loss.<key>`.
+KEY_ALIASES = {"train.loss.": "loss."}
+
+
 def replace(cfg: Any, key: str, value: Any) -> Any:
   """Returns `cfg` with the dotted `key` set to `value` (coerced to the field's type)."""
+  if isinstance(cfg, Config):
+    for alias, target in KEY_ALIASES.items():
+      if key.startswith(alias):
+        key = target + key[len(alias):]
   head, _, rest = key.partition(".")
   hints = _field_types(type(cfg))
   if head not in hints:

@@ -1,8 +1,8 @@
-"""Pose loss (paper eq. 5 / the authors' `pose_losses.py`, R§5.2) and pose helpers (jnp).
+"""Pose loss (paper eq. 4 / the authors' `pose_losses.py`, R§5.2) and pose helpers (jnp).
 
     L = mean_i |t_pred - t_gt| (2 entries) + alpha * rot,
     rot = mean |R_pred^T R_gt - I_2| (4 entries; "relative", authors' code) or
-          mean |R_pred - R_gt|        (4 entries; "absolute", paper eq. 5),
+          mean |R_pred - R_gt|        (4 entries; "absolute", paper eq. 4),
 
 with R = [[c, -s], [s, c]] from (cos, sin) and a (masked) mean over the batch.
 """
@@ -78,4 +78,96 @@ def pose_loss(pose: dict, target_3dof: jax.Array, loss_cfg: config_lib.LossConfi
       "trans_err_m": _masked_mean(trans_err, weights),
       "yaw_err_deg": _masked_mean(jnp.degrees(yaw_err), weights),
   }
+  return loss, terms
+
+
+# ---------------------------------------------------------------------------------------------
+# Dense supervision of the correlation volume (DESIGN.md, "Dense correlation supervision").
+
+
+def flow_targets(rel_3dof: jax.Array, lss_cfg: config_lib.LSSConfig) -> jax.Array:
+  """GT shift, in cells, of the content of every crop cell from frame t to frame t+1.
+
+  A static point at the centre p of crop cell (i, j) (ego frame t, x forward, y left) is seen
+  from frame t+1 at p' = R(yaw)^T (p - t), with (x, y, yaw) = `rel_3dof` the motion of the
+  vehicle (T_{t+1<-t} of the targets); the shift is (p' - p) / cell. Planar motion: the same for
+  every height, so every cell of the ground plane has one.
+
+  Args:
+    rel_3dof: f32[B, 3] (x, y, yaw).
+    lss_cfg: the crop (crop_x0, crop_y0, crop_shape) and grid (grid_min_m, cell_m).
+  Returns:
+    f32[B, X, Y, 2] (dx, dy) in cells, X, Y = lss_cfg.crop_shape; the correlation channel that
+    matches shift (dx, dy) is (dx + r) (2r + 1) + (dy + r) (`correlation.displacements`).
+  """
+  cell = lss_cfg.cell_m
+  num_x, num_y = lss_cfg.crop_shape
+  px = lss_cfg.grid_min_m[0] + (lss_cfg.crop_x0 + jnp.arange(num_x, dtype=jnp.float32) + 0.5) * cell
+  py = lss_cfg.grid_min_m[1] + (lss_cfg.crop_y0 + jnp.arange(num_y, dtype=jnp.float32) + 0.5) * cell
+  px, py = jnp.meshgrid(px, py, indexing="ij")  # [X, Y]
+  rel = rel_3dof.astype(jnp.float32)
+  tx, ty = rel[:, 0, None, None], rel[:, 1, None, None]
+  c, s = jnp.cos(rel[:, 2])[:, None, None], jnp.sin(rel[:, 2])[:, None, None]
+  qx = c * (px - tx) + s * (py - ty)  # R^T (p - t)
+  qy = -s * (px - tx) + c * (py - ty)
+  return jnp.stack([qx - px, qy - py], axis=-1) / cell  # [B, X, Y, 2]
+
+
+def flow_soft_target(flow: jax.Array, max_shift: int) -> jax.Array:
+  """Bilinear weights f32[B, X, Y, (2r + 1)^2] of each cell's shift over the integer shifts
+  (channel (dx + r) (2r + 1) + (dy + r)); they sum to 1 when |dx|, |dy| <= r."""
+  r = max_shift
+  grid = jnp.arange(-r, r + 1, dtype=jnp.float32)  # [2r + 1]
+  wx = jnp.maximum(0.0, 1.0 - jnp.abs(flow[..., 0, None] - grid))  # [B, X, Y, 2r + 1]
+  wy = jnp.maximum(0.0, 1.0 - jnp.abs(flow[..., 1, None] - grid))
+  weights = wx[..., :, None] * wy[..., None, :]  # [B, X, Y, dx, dy]
+  return weights.reshape(*flow.shape[:-1], (2 * r + 1) ** 2)
+
+
+def flow_weight_at(step: jax.Array, loss_cfg: config_lib.LossConfig) -> jax.Array:
+  """The flow-loss weight at `step`: `flow_weight`, ramped linearly to `flow_weight_end` over
+  `flow_anneal_steps` when that is > 0."""
+  if loss_cfg.flow_anneal_steps <= 0:
+    return jnp.float32(loss_cfg.flow_weight)
+  frac = jnp.clip(step.astype(jnp.float32) / loss_cfg.flow_anneal_steps, 0.0, 1.0)
+  return loss_cfg.flow_weight + (loss_cfg.flow_weight_end - loss_cfg.flow_weight) * frac
+
+
+def correlation_flow_loss(corr: jax.Array, corr_valid: jax.Array, rel_3dof: jax.Array,
+                          lss_cfg: config_lib.LSSConfig, max_shift: int,
+                          loss_cfg: config_lib.LossConfig) -> tuple[jax.Array, dict]:
+  """Cross-entropy (+ optional soft-argmax EPE) of the correlation volume against the GT shifts.
+
+  Args:
+    corr: f32[B, X, Y, K] the model's correlation volume (aux "corr").
+    corr_valid: f32[B, X, Y, K] 1 where both cells of the shift hold features (aux "corr_valid").
+    rel_3dof: f32[B, 3] GT motion.
+  Returns:
+    (loss, terms): loss = mean over supervised cells of CE + flow_epe_weight * EPE; a cell is
+    supervised when its GT shift lies inside the window (|dx|, |dy| <= r) and every shift with
+    bilinear weight is valid. Terms "flow_ce", "flow_epe_cells" (soft-argmax end-point error),
+    "flow_cells" (fraction of cells supervised).
+  """
+  r = max_shift
+  flow = flow_targets(rel_3dof, lss_cfg)  # [B, X, Y, 2]
+  if corr.shape[1:3] != flow.shape[1:3] or corr.shape[-1] != (2 * r + 1) ** 2:
+    raise ValueError(f"correlation_flow_loss: corr {corr.shape} does not match the crop "
+                     f"{lss_cfg.crop_shape} and r = {r}")
+  target = flow_soft_target(flow, r)  # [B, X, Y, K]
+  inside = jnp.all(jnp.abs(flow) <= r, axis=-1)
+  covered = jnp.sum(target * corr_valid, axis=-1) >= 1.0 - 1e-4
+  mask = (inside & covered).astype(jnp.float32)  # [B, X, Y]
+  log_p = jax.nn.log_softmax(corr.astype(jnp.float32) / loss_cfg.flow_temperature, axis=-1)
+  ce = -jnp.sum(target * log_p, axis=-1)  # [B, X, Y]
+  shifts = jnp.arange(-r, r + 1, dtype=jnp.float32)
+  kx = jnp.repeat(shifts, 2 * r + 1)  # channel k -> dx
+  ky = jnp.tile(shifts, 2 * r + 1)  # channel k -> dy
+  p = jnp.exp(log_p)
+  soft = jnp.stack([jnp.sum(p * kx, -1), jnp.sum(p * ky, -1)], axis=-1)  # [B, X, Y, 2]
+  epe = jnp.sqrt(jnp.sum((soft - flow) ** 2, axis=-1) + 1e-12)
+  count = jnp.maximum(jnp.sum(mask), 1.0)
+  ce_mean = jnp.sum(ce * mask) / count
+  epe_mean = jnp.sum(epe * mask) / count
+  loss = ce_mean + loss_cfg.flow_epe_weight * epe_mean
+  terms = {"flow_ce": ce_mean, "flow_epe_cells": epe_mean, "flow_cells": jnp.mean(mask)}
   return loss, terms

@@ -28,6 +28,8 @@ Out-of-window points go to one extra segment that is sliced off (dropped for "sc
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 
@@ -82,8 +84,9 @@ def voxel_pool(points: jax.Array, features: jax.Array, *, grid_min: tuple[float,
   return pooled[: num_x * num_y].reshape(num_x, num_y, features.shape[1])  # [X, Y, C]
 
 
-def _window(lss_cfg, halo: int):
-  """(x0, y0, X_w, Y_w): the crop widened by `halo`, in cell indices of the full grid."""
+def bev_window(lss_cfg, halo: int = 0) -> tuple[int, int, int, int]:
+  """(x0, y0, X_w, Y_w): the crop widened by `halo`, in cell indices of the full grid; X_w x Y_w
+  is the spatial shape of `lift_splat`'s output."""
   (num_x, num_y), (crop_x, crop_y) = lss_cfg.grid_shape, lss_cfg.crop_shape
   if halo < 0:
     raise ValueError(f"lss.lift_splat: halo must be >= 0, got {halo}")
@@ -107,7 +110,7 @@ def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, in
     (crop_x0 - halo, crop_y0 - halo); X_w * Y_w (the discarded segment) for points outside the full
     grid, outside the window or outside z_range_m.
   """
-  x0, y0, win_x, win_y = _window(lss_cfg, halo)
+  x0, y0, win_x, win_y = bev_window(lss_cfg, halo)
   K = jax.lax.stop_gradient(jnp.asarray(K, jnp.float32))
   cam_to_ego = jax.lax.stop_gradient(jnp.asarray(cam_to_ego, jnp.float32))
   if K.ndim != 3 or K.shape[1:] != (3, 3) or cam_to_ego.shape != (K.shape[0], 4, 4):
@@ -274,11 +277,32 @@ def _splat_by_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array
                         targets)[:, :num_cells]  # [B, cells, C]
 
 
+_COLUMNS_FAST_BRANCH_ONLY = False  # set by `columns_fast_branch_only`
+
+
+@contextlib.contextmanager
+def columns_fast_branch_only():
+  """While active, the "columns" splat is traced as its fast branch alone (no `lax.cond`; exact
+  only where `row_invariant_cells` holds). For FLOP counts of the branch that runs:
+  `cost_analysis()` adds up both branches of a cond. JAX's caches are cleared on entry and exit,
+  so no trace made inside is reused outside, or the other way round."""
+  global _COLUMNS_FAST_BRANCH_ONLY
+  jax.clear_caches()
+  _COLUMNS_FAST_BRANCH_ONLY = True
+  try:
+    yield
+  finally:
+    _COLUMNS_FAST_BRANCH_ONLY = False
+    jax.clear_caches()
+
+
 def _splat_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
                    num_cells: int) -> jax.Array:
   """The "columns" splat (module docstring), "matmul" when the cells depend on the row."""
   invariant, column_ids = row_invariant_cells(ids, num_cells)
   by_columns = lambda p, c, i, col: _splat_by_columns(p, c, i, col, num_cells)
+  if _COLUMNS_FAST_BRANCH_ONLY:
+    return by_columns(depth_probs, context, ids, column_ids)
   # Rematerialised: the branch not taken still adds its residuals (zeros) to the backward pass;
   # the matmul splat's [B, cells + 1, h w] weights would cost 155 MB at the paper shape.
   general = jax.checkpoint(lambda p, c, i, _: _splat_matmul(p, c, i, num_cells))
@@ -313,7 +337,7 @@ def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_
     raise ValueError(f"lss.lift_splat: expected context f32[{batch}, {h}, {w}, C], got "
                      f"{context.shape}")
   channels = context.shape[-1]
-  _, _, win_x, win_y = _window(lss_cfg, halo)
+  _, _, win_x, win_y = bev_window(lss_cfg, halo)
   num_cells = win_x * win_y
   ids = bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg,
                      halo=halo)  # [B, D, h, w]

@@ -231,7 +231,7 @@ def ate(gt_xyz: Any, est_xyz: Any, *, with_scale: bool) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Scale drift (paper eq. 6).
+# Scale drift (paper eq. 5).
 
 
 def scale_segments(gt: Any, *, segment_m: float) -> np.ndarray:
@@ -258,7 +258,7 @@ def scale_segments(gt: Any, *, segment_m: float) -> np.ndarray:
 
 
 def scale_drift(gt: Any, est: Any, *, segment_m: float = 10.0) -> dict[str, Any]:
-  """Scale drift D = mean_i |log2(d_i / d_i^GT)| (paper eq. 6) and its per-step variant.
+  """Scale drift D = mean_i |log2(d_i / d_i^GT)| (paper eq. 5) and its per-step variant.
 
   Segments: `scale_segments(gt, segment_m)`; d_i (d_i^GT) is the straight-line displacement of
   the estimate (GT) between the segment's first and last frame. A displacement length is

@@ -220,11 +220,18 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
 
   def loss_fn(params):
     variables = {"params": params, "batch_stats": state.batch_stats}
-    (pose, _), new_vars = model.apply(variables, batch["images"], batch["K"], batch["cam_to_ego"],
-                                      train=True, rngs={"dropout": rng},
-                                      mutable=["batch_stats"])
+    (pose, aux), new_vars = model.apply(variables, batch["images"], batch["K"],
+                                        batch["cam_to_ego"], train=True, rngs={"dropout": rng},
+                                        mutable=["batch_stats"])
     pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
     loss, terms = losses.pose_loss(pose, batch["rel_3dof"], loss_cfg)
+    if loss_cfg.flow_weight or loss_cfg.flow_weight_end:
+      flow_loss, flow_terms = losses.correlation_flow_loss(
+          aux["corr"], aux["corr_valid"], batch["rel_3dof"], model.cfg.lss,
+          model.cfg.correlation.max_shift, loss_cfg)
+      flow_weight = losses.flow_weight_at(state.step, loss_cfg)
+      loss = loss + flow_weight * flow_loss
+      terms = dict(terms, **flow_terms, flow_weight=flow_weight)
     return loss, (terms, new_vars.get("batch_stats", {}))
 
   params = state.params

@@ -146,13 +146,13 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   # Stages compose to the full model with every correlation form.
   assert set(results["composition"]) == {"default", *correlation.IMPLS}
   assert all(r["ok"] for r in results["composition"].values()), results["composition"]
-  assert [r["variant"] for r in results["stages"]] == ["backbone_fpn", "depth_heads",
-                                                       "lift_splat", "correlation", "decoder"]
+  stages = {r["variant"]: r for r in results["stages"]}
+  assert list(stages) == ["encoder", "lift_splat", "correlation", "decoder"]
   assert results["stages"][0]["flops"] > 0
   # The smoke preset's "columns" splat takes its fast branch on the KITTI rig; FLOPs count that
   # branch, not both lax.cond branches.
   assert results["columns_fast_path"]
-  for row in [r for r in kernel_rows if r["variant"] == "columns"] + results["stages"][2:3]:
+  for row in [r for r in kernel_rows if r["variant"] == "columns"] + [stages["lift_splat"]]:
     assert 0 < row["flops"] < row["flops_all_cond_branches"], row["name"]
   (infer,) = results["inference"]
   assert infer["pairs"] == 1 and infer["frames_per_s"] > 0

@@ -320,6 +320,56 @@ def test_smoke_eval_forward(smoke):
   assert float(jnp.abs(aux["bev"][:, 0] - aux["bev"][:, 1]).max()) > 1e-4
 
 
+def _staged_forward(model, variables, images, K, cam_to_ego):
+  """`BEVOdom`'s stage methods, each on its own part of the variables (`stage_variables`)."""
+  batch, _, height, width, _ = images.shape
+  frames = images.reshape(2 * batch, height, width, 3)
+  K2, cam_to_ego2 = jnp.repeat(K, 2, axis=0), jnp.repeat(cam_to_ego, 2, axis=0)
+
+  def run(stage, *args, **kwargs):
+    return model.apply(models.stage_variables(variables, stage), *args, method=stage, **kwargs)
+
+  probs, context = run("encode", frames, K2, cam_to_ego2, train=False)
+  bev, occupied = run("to_bev", probs, context, K2, cam_to_ego2, image_hw=(height, width),
+                      train=False)
+  corr, corr_valid = run("correlate", bev, occupied)
+  return run("decode", corr, train=False), {"bev": bev, "corr": corr, "corr_valid": corr_valid}
+
+
+@pytest.mark.parametrize("preset", ["smoke", "cpu"])
+def test_stage_methods_compose_to_the_model(preset, smoke):
+  """`__call__` is the composition of encode / to_bev / correlate / decode (what the benchmark
+  times), for both encoder families; the stages' variables partition the model's."""
+  if preset == "smoke":
+    _, model, variables, (images, K, cam_to_ego, _) = smoke
+  else:  # the compact encoder with a BEV conv + GroupNorm, at a smaller input
+    model = models.build_model(kitti_configs.get_config(preset).model)
+    assert model.cfg.encoder.backbone == "compact" and model.cfg.correlation.bev_conv_channels
+    K, cam_to_ego = _camera(2, (64, 192))
+    images = np.random.default_rng(0).normal(size=(2, 2, 64, 192, 3)).astype(np.float32)
+    variables = jax.jit(functools.partial(model.init, train=False))(jax.random.key(0), images, K,
+                                                                      cam_to_ego)
+  for collection, tree in variables.items():
+    owners = {name: [s for s in models.STAGES
+                     if name in models.stage_variables(variables, s).get(collection, {})]
+              for name in tree}
+    assert all(len(o) == 1 for o in owners.values()), (collection, owners)
+  assert models.stage_variables(variables, "correlate") == {}
+  pose, aux = jax.jit(functools.partial(model.apply, train=False))(variables, images, K,
+                                                                   cam_to_ego)
+  staged_pose, staged = jax.jit(functools.partial(_staged_forward, model))(variables, images, K,
+                                                                         cam_to_ego)
+  np.testing.assert_allclose(np.asarray(staged["bev"]),
+                             np.asarray(aux["bev"]).reshape(staged["bev"].shape), rtol=1e-5,
+                             atol=1e-6)
+  for key in ("corr", "corr_valid"):
+    np.testing.assert_allclose(np.asarray(staged[key]), np.asarray(aux[key]), rtol=1e-5,
+                               atol=1e-6)
+  for key in ("xy", "cossin"):
+    np.testing.assert_allclose(np.asarray(staged_pose[key]), np.asarray(pose[key]), rtol=1e-5,
+                               atol=1e-6)
+
+
 def test_smoke_forward_backward_trains(smoke):
   """Finite, nonzero gradients in every part (also through the lift-splat into the depth head) and
   the loss falls over a few Adam steps on one fixed batch."""
@@ -356,3 +406,46 @@ def test_smoke_forward_backward_trains(smoke):
   # Eval mode after training uses the updated running statistics.
   assert not np.allclose(np.asarray(batch_stats["backbone"]["stem_bn"]["mean"]),
                          np.asarray(variables["batch_stats"]["backbone"]["stem_bn"]["mean"]))
+
+
+def test_cpu_compact_model_shapes_and_groupnorm_is_per_example():
+  """The `cpu` preset (compact encoder, GroupNorm, BEV conv, 48 x 64 crop): shapes, no batch
+  statistics anywhere, and each pair's output independent of the other pairs in the batch."""
+  cfg = kitti_configs.get_config("cpu")
+  model = models.build_model(cfg.model)
+  height, width = 64, 192  # smaller than the preset's 96 x 320: the same layers, faster
+  K, cam_to_ego = _camera(2, (height, width))
+  images = np.random.default_rng(0).normal(size=(2, 2, height, width, 3)).astype(np.float32)
+  variables = model.init({"params": jax.random.key(0)}, images, K, cam_to_ego, train=False)
+  assert "batch_stats" not in variables or not jax.tree.leaves(variables["batch_stats"])
+  assert set(variables["params"]) >= {"encoder", "bev_conv", "bev_norm", "decoder"}
+  apply = jax.jit(functools.partial(model.apply, train=True))
+  pose, aux = apply(variables, images, K, cam_to_ego)
+  r = cfg.model.correlation.max_shift
+  assert aux["depth_probs"].shape == (2, 2, height // 8, width // 8, cfg.model.lss.num_depth_bins)
+  assert aux["bev"].shape == (2, 2, 48 + 2 * r, 64 + 2 * r, 32)
+  assert aux["corr"].shape == aux["corr_valid"].shape == (2, 48, 64, (2 * r + 1) ** 2)
+  valid = np.asarray(aux["corr_valid"])
+  assert set(np.unique(valid)) <= {0.0, 1.0} and 0.1 < valid.mean() < 1.0
+  other = images.copy()
+  other[1] = 0.0  # change pair 1 only
+  pose2, _ = apply(variables, other, K, cam_to_ego)
+  np.testing.assert_allclose(np.asarray(pose2["xy"][0]), np.asarray(pose["xy"][0]), rtol=1e-5,
+                             atol=1e-6)
+  assert not np.allclose(np.asarray(pose2["xy"][1]), np.asarray(pose["xy"][1]))
+
+
+def test_l2_feature_norm_gives_cosine_correlation():
+  cfg = kitti_configs.get_config("smoke")
+  m = cfg.model
+  mcfg = dataclasses.replace(m, correlation=dataclasses.replace(
+      m.correlation, feature_norm="l2", normalize=False))
+  model = models.build_model(mcfg)
+  height, width = cfg.data.image_hw
+  K, cam_to_ego = _camera(1, (height, width))
+  images = np.random.default_rng(1).normal(size=(1, 2, height, width, 3)).astype(np.float32)
+  variables = model.init({"params": jax.random.key(0)}, images, K, cam_to_ego, train=False)
+  _, aux = model.apply(variables, images, K, cam_to_ego, train=False)
+  norms = np.linalg.norm(np.asarray(aux["bev"]), axis=-1)
+  assert np.all((np.abs(norms - 1) < 1e-4) | (norms == 0)) and np.any(norms > 0)
+  assert np.abs(np.asarray(aux["corr"])).max() <= 1 + 1e-4

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from bevodom_jax import config as config_lib
-from bevodom_jax.models.bevodom import BEVOdom, compute_dtype
+from bevodom_jax.models.bevodom import (STAGES, BEVEncoder, BEVOdom, ImageEncoder, compute_dtype,
+                                        correlate_pairs, stage_variables)
 from bevodom_jax.models.depth_net import (ASPP, CameraSE, DeformableConv, DepthNet, camera_vector,
                                           deform_conv)
 from bevodom_jax.models.fpn import SecondFPN
@@ -23,7 +24,8 @@ def build_model(model_cfg: config_lib.ModelConfig, *, bn_axis_name: str | None =
 
 
 __all__ = [
-    "ASPP", "BEVOdom", "BasicBlock", "Bottleneck", "CameraSE", "DeformableConv", "DepthNet",
-    "PoseDecoder", "ResNet", "SecondFPN", "build_model", "camera_vector", "compute_dtype",
-    "deform_conv", "pose_matrix", "postprocess_heads", "stage_channels",
+    "ASPP", "BEVEncoder", "BEVOdom", "BasicBlock", "Bottleneck", "CameraSE", "DeformableConv",
+    "DepthNet", "ImageEncoder", "PoseDecoder", "ResNet", "STAGES", "SecondFPN", "build_model",
+    "camera_vector", "compute_dtype", "correlate_pairs", "deform_conv", "pose_matrix",
+    "postprocess_heads", "stage_channels", "stage_variables",
 ]

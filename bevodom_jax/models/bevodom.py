@@ -1,19 +1,24 @@
 """BEV-ODOM: image pair -> BEV maps -> local correlation -> relative pose T_{t+1<-t}.
 
-    images [B, 2, H, W, 3] -> [2B, H, W, 3] (row 2b + t = frame t of pair b)
-      -> ResNet C2..C5 -> SECOND-FPN [2B, h, w, 4 F] -> DepthNet (depth logits, context)
-      -> softmax over D (float32) -> lss.lift_splat (float32) -> BEV [2B, X + 2r', Y + 2r', C]
-      -> F1 = frame t, F2 = frame t+1 -> correlation (float32) [B, X, Y, (2r + 1)^2] [/ C]
-      -> PoseDecoder -> {"xy", "cossin"}
+    images [B, 2, H, W, 3] -> frames [2B, H, W, 3] (row 2b + t = frame t of pair b)
+      encode:    ResNet C2..C5 -> SECOND-FPN [2B, h, w, 4 F] -> DepthNet (depth logits, context)
+                 or CompactEncoder (depth logits, context)
+                 -> softmax over D (float32)         -> depth_probs [2B, h, w, D], context
+      to_bev:    lss.lift_splat (float32) [-> 3x3 conv + norm] [-> L2 per cell]
+                                                     -> BEV [2B, X + 2r', Y + 2r', C]
+      correlate: F1 = frame t, F2 = frame t+1 -> correlation (float32) [B, X, Y, (2r + 1)^2] [/ C]
+      decode:    PoseDecoder -> {"xy", "cossin"}
 
-Convolutions and dense layers compute in `model_cfg.dtype`; params, lift-splat, correlation and
-the pose post-processing are float32. Images are expected ImageNet-normalised RGB.
+`BEVOdom.__call__` is the composition of the four stage methods; each can be run on its own with
+`model.apply(stage_variables(variables, "encode"), ..., method="encode")` (the benchmark's model
+stages do). Convolutions and dense layers compute in `model_cfg.dtype`; params, lift-splat,
+correlation and the pose post-processing are float32. Images are expected ImageNet-normalised RGB.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Mapping
 
 import flax.linen as nn
 import jax
@@ -22,18 +27,176 @@ import jax.numpy as jnp
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import lss
+from bevodom_jax.models.compact import OUTPUT_STRIDE as COMPACT_STRIDE
+from bevodom_jax.models.compact import CompactEncoder
 from bevodom_jax.models.depth_net import DepthNet
 from bevodom_jax.models.fpn import SecondFPN
 from bevodom_jax.models.pose_decoder import PoseDecoder
-from bevodom_jax.models.resnet import ResNet
+from bevodom_jax.models.resnet import ResNet, conv, norm_layer
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+FEATURE_NORMS = ("none", "l2")
+L2_EPS = 1e-6
+
+# The stage methods of `BEVOdom`, in the order `__call__` composes them, and the top-level
+# variable names (every collection) each one reads; the names depend on the config (the ResNet
+# family has backbone/neck/depth_net, the compact one encoder; bev_* only with a BEV conv).
+STAGE_MODULES = {
+    "encode": ("backbone", "neck", "depth_net", "encoder"),
+    "to_bev": ("bev_conv", "bev_norm"),
+    "correlate": (),
+    "decode": ("decoder",),
+}
+STAGES = tuple(STAGE_MODULES)
 
 
 def compute_dtype(name: str) -> Any:
   if name not in _DTYPES:
     raise ValueError(f"model.dtype: expected one of {sorted(_DTYPES)}, got {name!r}")
   return _DTYPES[name]
+
+
+def stage_variables(variables: Mapping[str, Any], stage: str) -> dict[str, Any]:
+  """The part of `BEVOdom`'s variables that the stage method `stage` reads (collections it has
+  nothing in are left out, so "correlate" gets {})."""
+  if stage not in STAGE_MODULES:
+    raise ValueError(f"stage_variables: expected a stage of {STAGES}, got {stage!r}")
+  keep = STAGE_MODULES[stage]
+  out = {}
+  for collection, tree in variables.items():
+    part = {name: value for name, value in tree.items() if name in keep}
+    if part:
+      out[collection] = part
+  return out
+
+
+def conv_bev(bev: jax.Array, channels: int, norm: str, train: bool, *, dtype: Any,
+             bn_axis_name: str | None) -> jax.Array:
+  """One 3x3 conv (zero padding) + norm on each BEV map `[2B, X', Y', C] -> [2B, X', Y', F]`;
+  no activation, so the maps keep both signs for the dot product."""
+  x = conv(channels, 3, dtype=dtype, name="bev_conv")(bev)
+  return norm_layer(norm, train, dtype=dtype, axis_name=bn_axis_name, name="bev_norm")(x)
+
+
+def correlate_pairs(corr_cfg: config_lib.CorrelationConfig, bev: jax.Array,
+                    occupied: jax.Array | None = None, *,
+                    impl: str | None = None) -> tuple[jax.Array, jax.Array | None]:
+  """Correlation of each pair's BEV maps (the `correlate` stage; no parameters).
+
+  Args:
+    corr_cfg: `model.correlation` (max_shift, halo, normalize).
+    bev: f32[2B, X', Y', C], row 2b + t = frame t of pair b (X' = X + 2 r with the halo).
+    occupied: optional f32[2B, X', Y', 1], 1 where a cell pooled a frustum point.
+    impl: the correlation form (`correlation.IMPLS`; None: `correlation.default_impl()`).
+  Returns:
+    (corr f32[B, X, Y, (2r + 1)^2] (/ C with corr_cfg.normalize), corr_valid f32[B, X, Y, K]: 1
+    where both cells of the shift are occupied; None without `occupied`).
+  """
+  if bev.ndim != 4 or bev.shape[0] % 2:
+    raise ValueError(f"correlate_pairs: expected bev f32[2B, X', Y', C], got {bev.shape}")
+  r = corr_cfg.max_shift
+  correlate = (correlation_lib.halo_correlation if corr_cfg.halo
+               else correlation_lib.local_correlation)
+  pairs = bev.astype(jnp.float32).reshape(-1, 2, *bev.shape[1:])  # [B, 2, X', Y', C]
+  corr = correlate(pairs[:, 0], pairs[:, 1], r, impl=impl).astype(jnp.float32)  # [B, X, Y, K]
+  if corr_cfg.normalize:
+    corr = corr / bev.shape[-1]
+  corr_valid = None
+  if occupied is not None:
+    occupied = occupied.reshape(-1, 2, *occupied.shape[1:])
+    corr_valid = correlate(occupied[:, 0], occupied[:, 1], r, impl=impl)  # 1: both cells pooled
+  return corr, corr_valid
+
+
+class ImageEncoder(nn.Module):
+  """The `encode` stage: the image network (either encoder family) and the depth distribution.
+
+  `__call__(frames f32[N, H, W, 3], K f32[N, 3, 3], cam_to_ego f32[N, 4, 4], *, train)
+  -> (depth_probs f32[N, h, w, D], context f32[N, h, w, C])`, h, w = ceil(H, W / stride).
+  Its submodules are named backbone / neck / depth_net (ResNet family) or encoder (compact).
+  """
+
+  cfg: config_lib.ModelConfig
+  bn_axis_name: str | None = None
+
+  @nn.compact
+  def __call__(self, frames: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
+               train: bool) -> tuple[jax.Array, jax.Array]:
+    cfg, enc, bn_axis = self.cfg, self.cfg.encoder, self.bn_axis_name
+    dtype = compute_dtype(cfg.dtype)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+      raise ValueError(f"BEVOdom.encode: expected frames f32[N, H, W, 3], got {frames.shape}")
+    num, height, width, _ = frames.shape
+    if K.shape != (num, 3, 3) or cam_to_ego.shape != (num, 4, 4):
+      raise ValueError(f"BEVOdom.encode: expected K [{num}, 3, 3] and cam_to_ego [{num}, 4, 4], "
+                       f"got {K.shape} and {cam_to_ego.shape}")
+    image_hw = (height, width)
+    K, cam_to_ego = K.astype(jnp.float32), cam_to_ego.astype(jnp.float32)
+    if enc.backbone == "compact":
+      if enc.output_stride != COMPACT_STRIDE:
+        raise ValueError(f"model.encoder.output_stride: the compact encoder has stride "
+                         f"{COMPACT_STRIDE}, got {enc.output_stride}")
+      encoder = CompactEncoder(enc.base_width, cfg.lss.num_depth_bins, cfg.lss.context_channels,
+                               cfg.norm, enc.compact_stem, dtype=dtype, bn_axis_name=bn_axis,
+                               name="encoder")
+      depth_logits, context = encoder(frames.astype(dtype), train=train)
+    else:
+      backbone = ResNet(enc.backbone, enc.base_width, dtype=dtype, bn_axis_name=bn_axis,
+                        name="backbone")
+      levels = backbone(frames.astype(dtype), train=train)  # C2..C5
+      neck = SecondFPN(image_hw, enc.fpn_channels, enc.output_stride, dtype=dtype,
+                       bn_axis_name=bn_axis, name="neck")
+      features = neck(levels, train=train)  # [N, h, w, 4 F]
+      depth_net = DepthNet(
+          image_hw, cfg.lss.num_depth_bins, cfg.lss.context_channels, enc.depth_net_channels,
+          enc.num_depth_blocks, enc.use_aspp, enc.aspp_dropout, enc.dcn, enc.dcn_groups,
+          enc.use_camera_se, dtype=dtype, bn_axis_name=bn_axis, name="depth_net")
+      depth_logits, context = depth_net(features, K, cam_to_ego, train=train)
+    depth_probs = lss.depth_distribution(depth_logits, K, cam_to_ego, image_hw=image_hw,
+                                         stride=enc.output_stride, lss_cfg=cfg.lss)  # [N,h,w,D]
+    feature_hw = (math.ceil(height / enc.output_stride), math.ceil(width / enc.output_stride))
+    if depth_probs.shape[1:3] != feature_hw:
+      raise ValueError(f"BEVOdom: feature map {depth_probs.shape[1:3]} != ceil(image / stride) "
+                       f"{feature_hw}")
+    return depth_probs, context.astype(jnp.float32)  # [N, h, w, D], [N, h, w, C]
+
+
+class BEVEncoder(nn.Module):
+  """The `to_bev` stage: lift-splat of the crop (+ halo), optional BEV conv + norm (submodules
+  bev_conv, bev_norm), optional L2 normalisation per cell.
+
+  `__call__(depth_probs f32[N, h, w, D], context f32[N, h, w, C], K, cam_to_ego, *, image_hw,
+  train) -> (bev f32[N, X', Y', C'], occupied f32[N, X', Y', 1])`; `occupied` (no gradient) is 1
+  where the lift-splat (before any BEV conv) pooled a frustum point.
+  """
+
+  cfg: config_lib.ModelConfig
+  bn_axis_name: str | None = None
+
+  @nn.compact
+  def __call__(self, depth_probs: jax.Array, context: jax.Array, K: jax.Array,
+               cam_to_ego: jax.Array, *, image_hw: tuple[int, int],
+               train: bool) -> tuple[jax.Array, jax.Array]:
+    cfg, corr_cfg = self.cfg, self.cfg.correlation
+    dtype = compute_dtype(cfg.dtype)
+    if corr_cfg.feature_norm not in FEATURE_NORMS:
+      raise ValueError(f"model.correlation.feature_norm: expected one of {FEATURE_NORMS}, "
+                       f"got {corr_cfg.feature_norm!r}")
+    halo = corr_cfg.max_shift if corr_cfg.halo else 0
+    bev = lss.lift_splat(depth_probs, context, K.astype(jnp.float32),
+                         cam_to_ego.astype(jnp.float32), image_hw=tuple(image_hw),
+                         stride=cfg.encoder.output_stride, lss_cfg=cfg.lss, halo=halo)
+    # Cells that pooled any frustum point (before any BEV conv), for the flow loss's mask.
+    occupied = jax.lax.stop_gradient(
+        (jnp.sum(jnp.abs(bev.astype(jnp.float32)), -1, keepdims=True) > 0).astype(jnp.float32))
+    if corr_cfg.bev_conv_channels:
+      bev = conv_bev(bev.astype(dtype), corr_cfg.bev_conv_channels, cfg.norm, train,
+                     dtype=dtype, bn_axis_name=self.bn_axis_name)
+    if corr_cfg.feature_norm == "l2":
+      # Cosine correlation: the cell's feature direction matters, not how many points it pooled.
+      bev = bev.astype(jnp.float32)
+      bev = bev / jnp.maximum(jnp.linalg.norm(bev, axis=-1, keepdims=True), L2_EPS)
+    return bev.astype(jnp.float32), occupied
 
 
 class BEVOdom(nn.Module):
@@ -43,76 +206,86 @@ class BEVOdom(nn.Module):
   -> (pose, aux)`; the same K / cam_to_ego serve both frames of a pair.
   pose: {"xy": f32[B, 2] metres, "cossin": f32[B, 2] unit}, T_{t+1<-t}.
   aux: "depth_probs" f32[B, 2, h, w, D], "context" f32[B, 2, h, w, C],
-       "bev" f32[B, 2, X + 2 halo, Y + 2 halo, C] (crop + halo), "corr" f32[B, X, Y, K]
-       (after the optional / C).
+       "bev" f32[B, 2, X + 2 halo, Y + 2 halo, C] (crop + halo, after the optional BEV conv and
+       feature normalisation), "corr" f32[B, X, Y, K] (after the optional / C), "corr_valid"
+       f32[B, X, Y, K] (1 where both cells of the shift pooled frustum points).
   Training needs `mutable=["batch_stats"]` and, with ASPP dropout, `rngs={"dropout": key}`.
   `bn_axis_name`: mesh axis every BatchNorm reduces its statistics over (the shard_map train step;
   None under plain jit, where BN already sees the global batch).
+
+  `__call__` composes the stage methods below on the frames [2B, H, W, 3] (row 2b + t), with K
+  and cam_to_ego repeated per frame (K2, cam_to_ego2); each stage runs alone through
+  `model.apply(stage_variables(variables, name), ..., method=name)`:
+    encode(frames f32[2B, H, W, 3], K2, cam_to_ego2, *, train) -> (depth_probs, context)
+    to_bev(depth_probs, context, K2, cam_to_ego2, *, image_hw, train) -> (bev, occupied)
+    correlate(bev, occupied=None, *, impl=None) -> (corr, corr_valid or None)
+    decode(corr, *, train) -> pose
+  The stages' submodules share this module's scope, so the variable tree is flat: backbone, neck,
+  depth_net (ResNet family) or encoder (compact), bev_conv, bev_norm (with a BEV conv), decoder.
   """
 
   cfg: config_lib.ModelConfig
   bn_axis_name: str | None = None
 
-  @nn.compact
+  def setup(self):
+    self.image_encoder = ImageEncoder(self.cfg, self.bn_axis_name)
+    self.bev_encoder = BEVEncoder(self.cfg, self.bn_axis_name)
+    # The stage modules name their submodules at this module's level (backbone, ..., bev_norm).
+    nn.share_scope(self, self.image_encoder)
+    nn.share_scope(self, self.bev_encoder)
+    dec = self.cfg.decoder
+    self.decoder = PoseDecoder(dec.conv_channels, dec.conv_strides, dec.use_batchnorm,
+                               dec.input_batchnorm, dec.mlp_width, dec.head_width,
+                               dec.max_dist_m, dtype=compute_dtype(self.cfg.dtype),
+                               bn_axis_name=self.bn_axis_name, norm=self.cfg.norm,
+                               identity_rotation_init=dec.identity_rotation_init,
+                               input_softmax_temperature=dec.input_softmax_temperature)
+
+  def encode(self, frames: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
+             train: bool) -> tuple[jax.Array, jax.Array]:
+    """frames f32[N, H, W, 3], K f32[N, 3, 3], cam_to_ego f32[N, 4, 4] -> (depth_probs
+    f32[N, h, w, D], context f32[N, h, w, C]); see `ImageEncoder`."""
+    return self.image_encoder(frames, K, cam_to_ego, train=train)
+
+  def to_bev(self, depth_probs: jax.Array, context: jax.Array, K: jax.Array,
+             cam_to_ego: jax.Array, *, image_hw: tuple[int, int],
+             train: bool) -> tuple[jax.Array, jax.Array]:
+    """-> (bev f32[N, X', Y', C'], occupied f32[N, X', Y', 1]); `image_hw` (static) is the
+    network input (H, W) of `encode`; see `BEVEncoder`."""
+    return self.bev_encoder(depth_probs, context, K, cam_to_ego, image_hw=image_hw, train=train)
+
+  def correlate(self, bev: jax.Array, occupied: jax.Array | None = None, *,
+                impl: str | None = None) -> tuple[jax.Array, jax.Array | None]:
+    """bev f32[2B, X', Y', C] (row 2b + t) -> (corr f32[B, X, Y, K], corr_valid or None); see
+    `correlate_pairs`."""
+    return correlate_pairs(self.cfg.correlation, bev, occupied, impl=impl)
+
+  def decode(self, corr: jax.Array, *, train: bool) -> dict:
+    """corr f32[B, X, Y, K] -> {"xy": f32[B, 2], "cossin": f32[B, 2]}."""
+    return self.decoder(corr, train=train)
+
   def __call__(self, images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
                train: bool) -> tuple[dict, dict]:
-    cfg = self.cfg
-    bn_axis = self.bn_axis_name
-    enc = cfg.encoder
-    dtype = compute_dtype(cfg.dtype)
     if images.ndim != 5 or images.shape[1] != 2 or images.shape[-1] != 3:
       raise ValueError(f"BEVOdom: expected images f32[B, 2, H, W, 3], got {images.shape}")
     batch, _, height, width, _ = images.shape
     if K.shape != (batch, 3, 3) or cam_to_ego.shape != (batch, 4, 4):
       raise ValueError(f"BEVOdom: expected K [{batch}, 3, 3] and cam_to_ego [{batch}, 4, 4], "
                        f"got {K.shape} and {cam_to_ego.shape}")
-    image_hw = (height, width)
     frames = images.reshape(batch * 2, height, width, 3)  # [2B, H, W, 3], row 2b + t
     K2 = jnp.repeat(K.astype(jnp.float32), 2, axis=0)  # [2B, 3, 3]
     cam_to_ego2 = jnp.repeat(cam_to_ego.astype(jnp.float32), 2, axis=0)  # [2B, 4, 4]
 
-    backbone = ResNet(enc.backbone, enc.base_width, dtype=dtype, bn_axis_name=bn_axis,
-                      name="backbone")
-    levels = backbone(frames.astype(dtype), train=train)  # C2..C5
-    neck = SecondFPN(image_hw, enc.fpn_channels, enc.output_stride, dtype=dtype,
-                     bn_axis_name=bn_axis, name="neck")
-    features = neck(levels, train=train)  # [2B, h, w, 4 F]
-    depth_net = DepthNet(
-        image_hw, cfg.lss.num_depth_bins, cfg.lss.context_channels, enc.depth_net_channels,
-        enc.num_depth_blocks, enc.use_aspp, enc.aspp_dropout, enc.dcn, enc.dcn_groups,
-        enc.use_camera_se, dtype=dtype, bn_axis_name=bn_axis, name="depth_net")
-    depth_logits, context = depth_net(features, K2, cam_to_ego2, train=train)
-    depth_probs = lss.depth_distribution(depth_logits, K2, cam_to_ego2, image_hw=image_hw,
-                                         stride=enc.output_stride, lss_cfg=cfg.lss)  # [2B,h,w,D]
-    context = context.astype(jnp.float32)  # [2B, h, w, C]
-    feature_hw = (math.ceil(height / enc.output_stride), math.ceil(width / enc.output_stride))
-    if depth_probs.shape[1:3] != feature_hw:
-      raise ValueError(f"BEVOdom: feature map {depth_probs.shape[1:3]} != ceil(image / stride) "
-                       f"{feature_hw}")
-
-    max_shift = cfg.correlation.max_shift
-    halo = max_shift if cfg.correlation.halo else 0
-    bev = lss.lift_splat(depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,
-                         stride=enc.output_stride, lss_cfg=cfg.lss, halo=halo)
-    bev = bev.astype(jnp.float32).reshape(batch, 2, *bev.shape[1:])  # [B, 2, X', Y', C]
-    bev_t, bev_t1 = bev[:, 0], bev[:, 1]
-    if cfg.correlation.halo:
-      corr = correlation_lib.halo_correlation(bev_t, bev_t1, max_shift)
-    else:
-      corr = correlation_lib.local_correlation(bev_t, bev_t1, max_shift)
-    corr = corr.astype(jnp.float32)  # [B, X, Y, K]
-    if cfg.correlation.normalize:
-      corr = corr / bev.shape[-1]
-
-    dec = cfg.decoder
-    pose = PoseDecoder(dec.conv_channels, dec.conv_strides, dec.use_batchnorm,
-                       dec.input_batchnorm, dec.mlp_width, dec.head_width, dec.max_dist_m,
-                       dtype=dtype, bn_axis_name=bn_axis, name="decoder")(corr, train=train)
-    h, w = feature_hw
+    depth_probs, context = self.encode(frames, K2, cam_to_ego2, train=train)
+    bev, occupied = self.to_bev(depth_probs, context, K2, cam_to_ego2, image_hw=(height, width),
+                                train=train)
+    corr, corr_valid = self.correlate(bev, occupied)
+    pose = self.decode(corr, train=train)
     aux = {
-        "depth_probs": depth_probs.reshape(batch, 2, h, w, -1),
-        "context": context.reshape(batch, 2, h, w, -1),
-        "bev": bev,
+        "depth_probs": depth_probs.reshape(batch, 2, *depth_probs.shape[1:]),
+        "context": context.reshape(batch, 2, *context.shape[1:]),
+        "bev": bev.reshape(batch, 2, *bev.shape[1:]),  # [B, 2, X', Y', C]
         "corr": corr,
+        "corr_valid": corr_valid,
     }
     return pose, aux

@@ -1,7 +1,7 @@
 """Pose decoder (R§5.1 reconstruction of the v1 "CNNs + MLPs" head).
 
     corr [B, X, Y, K] -> [input BN] -> convs 3x3 (replicate padding, strides conv_strides,
-    BN + LeakyReLU(0.01) if use_batchnorm else ReLU) -> flatten -> Dense(mlp_width) LeakyReLU
+    N + LeakyReLU(0.01) if use_batchnorm else ReLU; N = BatchNorm, or GroupNorm for norm="group") -> flatten -> Dense(mlp_width) LeakyReLU
     -> trans head: Dense(head_width) LeakyReLU Dense(2) -> tanh * max_dist_m         -> xy
     -> rot head:   Dense(head_width) LeakyReLU Dense(2) -> tanh -> L2-normalise      -> cossin
 
@@ -15,6 +15,8 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from bevodom_jax.models.resnet import norm_layer
 
 # torch F.normalize eps.
 NORMALIZE_EPS = 1e-12
@@ -51,6 +53,9 @@ class PoseDecoder(nn.Module):
   max_dist_m: float = 4.0
   dtype: Any = jnp.float32
   bn_axis_name: str | None = None
+  norm: str = "batch"
+  identity_rotation_init: bool = False
+  input_softmax_temperature: float = 0.0
 
   @nn.compact
   def __call__(self, corr: jax.Array, *, train: bool) -> dict:
@@ -59,6 +64,8 @@ class PoseDecoder(nn.Module):
                        f"conv_strides {tuple(self.conv_strides)} must have the same length")
     if corr.ndim != 4:
       raise ValueError(f"PoseDecoder: expected corr f32[B, X, Y, K], got shape {corr.shape}")
+    if self.input_softmax_temperature > 0:
+      corr = jax.nn.softmax(corr.astype(jnp.float32) / self.input_softmax_temperature, axis=-1)
     x = corr.astype(self.dtype)
     if self.input_batchnorm:
       # Correlation values are sums of products of sum-pooled BEV cells; their scale varies by
@@ -70,8 +77,8 @@ class PoseDecoder(nn.Module):
       x = nn.Conv(features, (3, 3), strides=(stride, stride), padding="VALID",
                   use_bias=not self.use_batchnorm, dtype=self.dtype, name=f"conv{index}")(x)
       if self.use_batchnorm:
-        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
-                         dtype=self.dtype, axis_name=self.bn_axis_name, name=f"bn{index}")(x)
+        x = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
+                       name=f"bn{index}")(x)
         x = nn.leaky_relu(x, 0.01)
       else:
         x = nn.relu(x)
@@ -80,5 +87,9 @@ class PoseDecoder(nn.Module):
     heads = {}
     for head in ("trans", "rot"):
       h = nn.leaky_relu(nn.Dense(self.head_width, dtype=self.dtype, name=f"{head}_fc1")(x), 0.01)
-      heads[head] = nn.Dense(2, dtype=self.dtype, name=f"{head}_fc2")(h)
+      init = {}
+      if head == "rot" and self.identity_rotation_init:
+        init = dict(kernel_init=nn.initializers.variance_scaling(1e-4, "fan_in", "normal"),
+                    bias_init=lambda key, shape, dtype: jnp.array([1.0, 0.0], dtype))
+      heads[head] = nn.Dense(2, dtype=self.dtype, name=f"{head}_fc2", **init)(h)
     return postprocess_heads(heads["trans"], heads["rot"], self.max_dist_m)

@@ -13,6 +13,7 @@ BN: eps 1e-5, flax momentum 0.9 (= 1 - torch momentum 0.1, R§8.15); params floa
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -49,17 +50,41 @@ def batch_norm(train: bool, *, dtype: Any, name: str | None = None, momentum: fl
                       dtype=dtype, axis_name=axis_name, name=name)
 
 
+NORMS = ("batch", "group")
+GROUP_NORM_GROUPS = 8
+
+
+def norm_layer(kind: str, train: bool, *, dtype: Any, name: str,
+               axis_name: str | None = None):
+  """"batch": `batch_norm`; "group": GroupNorm over 8 groups (fewer when the channels are not a
+  multiple of 8), per example, so it needs no batch statistics and trains the same at any batch.
+  Returns a callable `f32[..., C] -> f32[..., C]`."""
+  if kind == "batch":
+    return batch_norm(train, dtype=dtype, axis_name=axis_name, name=name)
+  if kind != "group":
+    raise ValueError(f"model.norm: expected one of {NORMS}, got {kind!r}")
+
+  def apply(x):
+    groups = math.gcd(GROUP_NORM_GROUPS, x.shape[-1])
+    return nn.GroupNorm(num_groups=groups, epsilon=BN_EPS, dtype=dtype, name=name)(x)
+
+  return apply
+
+
 class BasicBlock(nn.Module):
-  """conv3x3(stride) BN ReLU conv3x3 BN (+ shortcut) ReLU; `f32[B, h, w, C] -> [B, h/s, w/s, F]`."""
+  """conv3x3(stride) N ReLU conv3x3 N (+ shortcut) ReLU; `f32[B, h, w, C] -> [B, h/s, w/s, F]`;
+  N = BatchNorm (`norm="batch"`, torchvision) or GroupNorm (`norm="group"`)."""
 
   features: int
   stride: int = 1
   dtype: Any = jnp.float32
   bn_axis_name: str | None = None
+  norm: str = "batch"
 
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
-    bn = functools.partial(batch_norm, train, dtype=self.dtype, axis_name=self.bn_axis_name)
+    bn = functools.partial(norm_layer, self.norm, train, dtype=self.dtype,
+                           axis_name=self.bn_axis_name)
     y = conv(self.features, 3, self.stride, dtype=self.dtype, name="conv1")(x)
     y = nn.relu(bn(name="bn1")(y))
     y = conv(self.features, 3, dtype=self.dtype, name="conv2")(y)

@@ -59,3 +59,58 @@ def pose_to_3dof(xy, cossin):
   for i in range(len(xy)):
     out[i] = [xy[i][0], xy[i][1], math.atan2(cossin[i][1], cossin[i][0])]
   return out
+
+
+def flow_targets(rel_3dof, grid_min, cell, crop_x0, crop_y0, crop_shape):
+  """GT shift (cells) of every crop cell's centre, one cell at a time: f64[B, X, Y, 2].
+
+  The static point at the cell centre p (frame t) is at q = R(yaw)^T (p - t) in frame t+1."""
+  rel_3dof = np.asarray(rel_3dof, np.float64)
+  num_x, num_y = crop_shape
+  out = np.zeros((rel_3dof.shape[0], num_x, num_y, 2))
+  for b in range(rel_3dof.shape[0]):
+    tx, ty, yaw = rel_3dof[b]
+    c, s = math.cos(yaw), math.sin(yaw)
+    for i in range(num_x):
+      for j in range(num_y):
+        px = grid_min[0] + (crop_x0 + i + 0.5) * cell
+        py = grid_min[1] + (crop_y0 + j + 0.5) * cell
+        qx = c * (px - tx) + s * (py - ty)
+        qy = -s * (px - tx) + c * (py - ty)
+        out[b, i, j] = ((qx - px) / cell, (qy - py) / cell)
+  return out
+
+
+def correlation_flow_loss(corr, corr_valid, flow, max_shift, temperature, epe_weight):
+  """Masked mean over cells of CE(softmax(corr / T), bilinear target) + epe_weight * EPE of the
+  soft-argmax; returns (loss, {"flow_ce", "flow_epe_cells", "flow_cells"})."""
+  corr = np.asarray(corr, np.float64)
+  corr_valid = np.asarray(corr_valid, np.float64)
+  flow = np.asarray(flow, np.float64)
+  r = max_shift
+  shifts = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)]
+  batch, num_x, num_y, _ = corr.shape
+  ce_sum = epe_sum = 0.0
+  cells = 0
+  for b in range(batch):
+    for i in range(num_x):
+      for j in range(num_y):
+        fx, fy = flow[b, i, j]
+        if abs(fx) > r or abs(fy) > r:
+          continue
+        weights = [max(0.0, 1 - abs(fx - dx)) * max(0.0, 1 - abs(fy - dy)) for dx, dy in shifts]
+        if sum(w * corr_valid[b, i, j, k] for k, w in enumerate(weights)) < 1 - 1e-4:
+          continue
+        logits = [corr[b, i, j, k] / temperature for k in range(len(shifts))]
+        top = max(logits)
+        log_z = top + math.log(sum(math.exp(v - top) for v in logits))
+        probs = [math.exp(v - log_z) for v in logits]
+        ce_sum += -sum(w * (v - log_z) for w, v in zip(weights, logits))
+        sx = sum(p * dx for p, (dx, _) in zip(probs, shifts))
+        sy = sum(p * dy for p, (_, dy) in zip(probs, shifts))
+        epe_sum += math.hypot(sx - fx, sy - fy)
+        cells += 1
+  count = max(cells, 1)
+  ce, epe = ce_sum / count, epe_sum / count
+  return ce + epe_weight * epe, {"flow_ce": ce, "flow_epe_cells": epe,
+                                 "flow_cells": cells / (batch * num_x * num_y)}

@@ -1,0 +1,95 @@
+"""Dense correlation supervision: GT flow and loss vs their loop twins (under jit), and physics."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bevodom_jax import config as config_lib
+from bevodom_jax import correlation
+from bevodom_jax import losses
+from bevodom_jax.reference import losses as ref_losses
+
+LSS = dataclasses.replace(config_lib.LSSConfig(), crop_x0=64, crop_y0=32, crop_shape=(12, 20))
+
+
+def test_flow_targets_match_reference_under_jit():
+  rel = np.array([[1.3, 0.2, 0.05], [0.0, 0.0, 0.0], [2.1, -0.4, -0.3]], np.float32)
+  got = jax.jit(functools.partial(losses.flow_targets, lss_cfg=LSS))(rel)
+  want = ref_losses.flow_targets(rel, LSS.grid_min_m, LSS.cell_m, LSS.crop_x0, LSS.crop_y0,
+                                 LSS.crop_shape)
+  np.testing.assert_allclose(np.asarray(got), want, atol=2e-5)
+
+
+def test_flow_targets_physics():
+  # Driving 1.6 m (2 cells) straight ahead: every static cell comes 2 cells closer.
+  flow = np.asarray(losses.flow_targets(jnp.array([[1.6, 0.0, 0.0]]), LSS))
+  np.testing.assert_allclose(flow[..., 0], -2.0, atol=1e-5)
+  np.testing.assert_allclose(flow[..., 1], 0.0, atol=1e-5)
+  # Turning left on the spot: a point straight ahead moves to the right (negative y).
+  lss = dataclasses.replace(LSS, crop_y0=63, crop_shape=(12, 2))  # y cells -0.8.. and 0..0.8 m
+  flow = np.asarray(losses.flow_targets(jnp.array([[0.0, 0.0, 0.1]]), lss))
+  assert np.all(flow[0, 4:, :, 1] < 0)
+
+
+def test_soft_target_is_bilinear_and_sums_to_one():
+  flow = jnp.array([[[[-1.25, 0.5]]]])
+  w = np.asarray(losses.flow_soft_target(flow, 2)).reshape(5, 5)  # [dx + 2, dy + 2]
+  assert w.sum() == pytest.approx(1.0)
+  assert w[0, 2] == pytest.approx(0.25 * 0.5) and w[1, 2] == pytest.approx(0.75 * 0.5)
+  assert w[1, 3] == pytest.approx(0.75 * 0.5) and w[0, 3] == pytest.approx(0.25 * 0.5)
+
+
+@pytest.mark.parametrize("epe_weight", [0.0, 0.5])
+def test_flow_loss_matches_reference_under_jit(epe_weight):
+  rng = np.random.default_rng(0)
+  r = 3
+  rel = np.array([[1.5, 0.3, 0.04], [2.9, -0.2, 0.2]], np.float32)  # the second leaves the window
+  corr = rng.normal(size=(2, *LSS.crop_shape, (2 * r + 1) ** 2)).astype(np.float32)
+  valid = (rng.uniform(size=corr.shape) > 0.1).astype(np.float32)
+  cfg = config_lib.LossConfig(flow_weight=1.0, flow_temperature=0.3, flow_epe_weight=epe_weight)
+  fn = jax.jit(functools.partial(losses.correlation_flow_loss, lss_cfg=LSS, max_shift=r,
+                                 loss_cfg=cfg))
+  loss, terms = fn(corr, valid, rel)
+  flow = ref_losses.flow_targets(rel, LSS.grid_min_m, LSS.cell_m, LSS.crop_x0, LSS.crop_y0,
+                                 LSS.crop_shape)
+  want, want_terms = ref_losses.correlation_flow_loss(corr, valid, flow, r, 0.3, epe_weight)
+  assert 0.0 < want_terms["flow_cells"] < 1.0  # both masks at work
+  assert float(loss) == pytest.approx(want, rel=1e-5)
+  for key, value in want_terms.items():
+    assert float(terms[key]) == pytest.approx(value, rel=1e-5, abs=1e-7), key
+
+
+def test_flow_loss_prefers_the_true_shift():
+  # Two textured maps, the second the first moved 2 cells closer: the correlation of the true
+  # pair has a lower flow loss than that of a pair with no motion.
+  rng = np.random.default_rng(1)
+  r = 3
+  world = rng.normal(size=(1, 40, 40, 8)).astype(np.float32)
+  lss = dataclasses.replace(LSS, crop_x0=64, crop_y0=44, crop_shape=(16, 40))
+  f1 = world[:, 10:26]
+  f2 = np.pad(world, ((0, 0), (0, 2), (0, 0), (0, 0)))[:, 12:28]  # content 2 cells closer
+  cfg = config_lib.LossConfig(flow_weight=1.0, flow_temperature=1.0)
+  corr_true = correlation.local_correlation(jnp.asarray(f1), jnp.asarray(f2), r) / 8
+  corr_none = correlation.local_correlation(jnp.asarray(f1), jnp.asarray(f1), r) / 8
+  valid = jnp.ones_like(corr_true)
+  moved = jnp.array([[1.6, 0.0, 0.0]])
+  loss_true, _ = losses.correlation_flow_loss(corr_true, valid, moved, lss, r, cfg)
+  loss_none, _ = losses.correlation_flow_loss(corr_none, valid, moved, lss, r, cfg)
+  assert float(loss_true) < float(loss_none) - 0.5
+
+
+def test_flow_weight_schedule():
+  cfg = config_lib.LossConfig(flow_weight=1.0, flow_weight_end=0.2, flow_anneal_steps=100)
+  got = [float(losses.flow_weight_at(jnp.int32(s), cfg)) for s in (0, 50, 100, 500)]
+  assert got == pytest.approx([1.0, 0.6, 0.2, 0.2])
+  assert float(losses.flow_weight_at(jnp.int32(7), config_lib.LossConfig(flow_weight=0.3))) == (
+      pytest.approx(0.3))
+
+
+def test_train_loss_alias():
+  cfg = config_lib.apply_overrides(config_lib.Config(), ["train.loss.flow_weight=0.5"])
+  assert cfg.loss.flow_weight == 0.5
