@@ -25,8 +25,18 @@ from typing import Any, Sequence
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TF is only the input pipeline: no banners
 
 import bevodom_jax  # noqa: E402,F401  (sets XLA flags before JAX starts; see DESIGN.md)
+import jax  # noqa: E402
+from jax.experimental import multihost_utils  # noqa: E402
+
 from bevodom_jax import config as config_lib  # noqa: E402
-from experiments.configs import kitti as presets
+from bevodom_jax import distributed  # noqa: E402
+from bevodom_jax import evaluation  # noqa: E402
+from bevodom_jax import inference  # noqa: E402
+from bevodom_jax import train as train_lib  # noqa: E402
+from data_prep import kitti as kitti_build  # noqa: E402
+from data_prep import kitti_layout  # noqa: E402
+from data_prep import synthetic  # noqa: E402
+from experiments.configs import kitti as presets  # noqa: E402
 
 
 class UsageError(Exception):
@@ -78,9 +88,6 @@ def resolve_config(args: argparse.Namespace) -> config_lib.Config:
 
 def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
   """Generates / checks the KITTI-layout root and builds the TFRecords; returns (cfg, root)."""
-  from data_prep import kitti as kitti_build
-  from data_prep import kitti_layout
-
   sequences = list(dict.fromkeys(cfg.data.train_sequences + cfg.data.test_sequences))
   if cfg.data.kitti_root:
     root = os.path.abspath(cfg.data.kitti_root)
@@ -96,14 +103,16 @@ def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
         raise UsageError(f"test sequence {name}: {root}/poses/{name}.txt not found; evaluation "
                          "needs ground-truth poses (KITTI has them for 00-10 only)")
   else:
-    from data_prep import synthetic
-
     root = os.path.abspath(cfg.data.synthetic_root)
     if cfg.data.synthetic_frames or cfg.data.synthetic_seed:  # one cached world per parameter set
       root += f"-f{cfg.data.synthetic_frames}-s{cfg.data.synthetic_seed}"
+    style = {}
+    if cfg.data.synthetic_style != "default":
+      root += f"-{cfg.data.synthetic_style}"
+      style = {"style": cfg.data.synthetic_style}
     try:
       synthetic.generate(root, sequences, frames=cfg.data.synthetic_frames or None,
-                         seed=cfg.data.synthetic_seed)
+                         seed=cfg.data.synthetic_seed, **style)
     except ValueError as e:  # unknown sequence name, a folder of other parameters, ...
       raise UsageError(f"synthetic world {root}: {e}") from None
   tf_root = cfg.data.tfrecord_root or os.path.join(
@@ -116,114 +125,12 @@ def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
   return cfg, root
 
 
-def _local_mesh():
-  """A mesh of this process's own devices: evaluation runs on process 0 alone."""
-  import jax
-  import numpy as np
-  from jax.sharding import Mesh
-
-  from bevodom_jax import sharding as sharding_lib
-
-  return Mesh(np.array(jax.local_devices()), (sharding_lib.DATA_AXIS,))
-
-
-def to_local(state: Any, mesh) -> Any:
-  """A (replicated, possibly multi-process) train state -> host copy -> replicated on `mesh`."""
-  import jax
-  import numpy as np
-
-  from bevodom_jax import sharding as sharding_lib
-
-  with jax.transfer_guard("allow"):
-    host = jax.tree.map(lambda x: np.asarray(x.addressable_data(0)) if isinstance(
-        x, jax.Array) else x, state)
-    return sharding_lib.put_replicated(host, mesh)
-
-
-def make_predict_fn(cfg: config_lib.Config, state: Any):
-  """batch dict -> f[B, 3] (x, y, yaw) of T_{t+1<-t}, on this process's devices."""
-  import jax
-  import numpy as np
-
-  from bevodom_jax import sharding as sharding_lib
-  from bevodom_jax import train as train_lib
-
-  mesh = _local_mesh()
-  local_state = to_local(state, mesh)
-  step = train_lib.make_eval_step(cfg, mesh)
-  n_dev = mesh.size
-
-  def predict(batch: dict[str, np.ndarray]) -> np.ndarray:
-    host = train_lib.select_batch(batch, train_lib.EVAL_KEYS)
-    n = host["images"].shape[0]
-    pad = (-n) % n_dev  # the eval batch must split over the local devices
-    if pad:
-      host = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for k, v in host.items()}
-    with jax.transfer_guard("allow"):
-      pose, _ = step(local_state, sharding_lib.host_to_global(host, mesh, n + pad))
-      pose = jax.device_get(pose)
-    xy, cossin = pose["xy"][:n], pose["cossin"][:n]
-    return np.concatenate([xy, np.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
-
-  return predict
-
-
-def make_periodic_eval(cfg: config_lib.Config, max_batches: int = 25):
-  """eval_fn(state, step) for training: per-pair errors on the first batches of each test seq."""
-  import numpy as np
-
-  from bevodom_jax import input_pipeline
-
-  def eval_fn(state: Any, step: int) -> dict[str, float]:
-    predict = make_predict_fn(cfg, state)
-    out = {}
-    for seq in cfg.data.test_sequences:
-      data = input_pipeline.eval_dataset(
-          cfg.data.tfrecord_root, cfg.data, seq, batch_size=cfg.eval.batch_size,
-          frame_step=config_lib.eval_frame_step(cfg.data, seq))
-      t_err, yaw_err = [], []
-      for i, batch in enumerate(data):
-        if i >= max_batches:
-          break
-        keep = np.asarray(batch["mask"], bool)
-        pred, gt = predict(batch)[keep], np.asarray(batch["rel_3dof"])[keep]
-        t_err.append(np.linalg.norm(pred[:, :2] - gt[:, :2], axis=1))
-        dyaw = np.angle(np.exp(1j * (pred[:, 2] - gt[:, 2])))
-        yaw_err.append(np.degrees(np.abs(dyaw)))
-      out[f"{seq}/trans_err_m"] = float(np.mean(np.concatenate(t_err)))
-      out[f"{seq}/yaw_err_deg"] = float(np.mean(np.concatenate(yaw_err)))
-    return out
-
-  return eval_fn
-
-
-def load_state(cfg: config_lib.Config, checkpoint: str):
-  """The train state of `checkpoint`: a checkpoints folder (newest good step) or one step folder."""
-  from bevodom_jax import checkpoint as checkpoint_lib
-  from bevodom_jax import sharding as sharding_lib
-  from bevodom_jax import train as train_lib
-
-  checkpoint = os.path.abspath(checkpoint)
-  if not os.path.isdir(checkpoint):
-    raise UsageError(f"--checkpoint {checkpoint}: no such folder")
-  step = None
-  if os.path.basename(checkpoint).isdigit():
-    checkpoint, step = os.path.dirname(checkpoint), int(os.path.basename(checkpoint))
-  mesh = sharding_lib.make_mesh(cfg.mesh)
-  abstract = train_lib.abstract_train_state(cfg, mesh)
-  ckpt = checkpoint_lib.Checkpointer(checkpoint, save_every=1, keep=1 << 30)
+def _load_state(cfg: config_lib.Config, checkpoint: str) -> train_lib.TrainState:
+  """`inference.load_state`, its errors turned into `UsageError`s (one line, exit code 2)."""
   try:
-    if step is None:
-      restored = ckpt.restore_latest(abstract, config_lib.to_dict(cfg))
-    else:
-      restored = ckpt.restore_step(step, abstract, config_lib.to_dict(cfg))
-  except (checkpoint_lib.CheckpointMismatchError, checkpoint_lib.CheckpointDamagedError) as e:
-    raise UsageError(f"--checkpoint: {e}") from None
-  finally:
-    ckpt.close()
-  if restored is None:
-    raise UsageError(f"--checkpoint {checkpoint}: holds no checkpoint")
-  return restored.state
+    return inference.load_state(cfg, checkpoint)
+  except inference.CheckpointLoadError as e:
+    raise UsageError(str(e)) from None
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -246,37 +153,29 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
   if args.checkpoint and not args.eval_only:
     raise UsageError("--checkpoint is only used with --eval-only")
 
-  import jax
-
   # Re-running or resuming a preset skips its (minutes-long on CPU) compilations.
   jax.config.update("jax_compilation_cache_dir", os.path.abspath(os.path.join("runs", "cache",
                                                                               "jax")))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-  from bevodom_jax import distributed
-
   distributed.initialize(cfg.mesh)  # before any JAX computation
   if jax.process_count() > 1:
-    from jax.experimental import multihost_utils
-
     if jax.process_index() == 0:  # one process writes the (shared) data folders
       prepare_data(cfg)
     multihost_utils.sync_global_devices("bevodom_jax: data ready")
   cfg, kitti_root = prepare_data(cfg)  # after the barrier: only finds the data complete
-  from bevodom_jax import evaluation
-  from bevodom_jax import train as train_lib
-
   if args.eval_only:
-    state = load_state(cfg, args.checkpoint)
+    state = _load_state(cfg, args.checkpoint)
     summary: dict[str, Any] = {"checkpoint": os.path.abspath(args.checkpoint)}
   else:
-    eval_fn = make_periodic_eval(cfg) if jax.process_count() == 1 else None
+    eval_fn = inference.make_periodic_eval(cfg) if jax.process_count() == 1 else None
     summary = train_lib.train_and_evaluate(cfg, workdir, eval_fn=eval_fn)
-    state = load_state(cfg, os.path.join(workdir, "checkpoints"))
+    state = _load_state(cfg, os.path.join(workdir, "checkpoints"))
 
   metrics = {}
   if jax.process_index() == 0:
-    metrics = evaluation.evaluate(cfg, make_predict_fn(cfg, state), cfg.data.tfrecord_root,
-                                  kitti_root, os.path.join(workdir, "eval"))
+    metrics = evaluation.evaluate(cfg, inference.make_predict_fn(cfg, state),
+                                  cfg.data.tfrecord_root, kitti_root,
+                                  os.path.join(workdir, "eval"))
   summary["eval"] = metrics
   summary["workdir"] = workdir
   return summary
