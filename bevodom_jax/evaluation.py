@@ -41,6 +41,33 @@ def se2_to_se3(xyyaw: np.ndarray) -> np.ndarray:
                     np.float64)
 
 
+# Pairs whose GT moves less than this are left out of the log2 scale error (stops: the ratio of
+# two near-zero lengths says nothing about scale).
+SCALE_MIN_MOTION_M = 0.1
+
+
+def pair_errors(pred_3dof: np.ndarray, gt_3dof: np.ndarray) -> dict[str, float]:
+  """Mean per-pair errors of relative motions f[N, 3] (x, y, yaw) against the GT f[N, 3].
+
+  Returns {"trans_err_m": mean |t_pred - t_gt|, "yaw_err_deg": mean |wrap(yaw_pred - yaw_gt)|,
+  "log2_scale_err": mean |log2(|t_pred| / |t_gt|)| over pairs with |t_gt| >= 0.1 m, "pairs"}.
+  """
+  pred = np.asarray(pred_3dof, np.float64)
+  gt = np.asarray(gt_3dof, np.float64)
+  if pred.shape != gt.shape or pred.ndim != 2 or pred.shape[1] != 3 or not len(pred):
+    raise ValueError(f"pair_errors: expected two f[N, 3] arrays with N > 0, got {pred.shape} and "
+                     f"{gt.shape}")
+  dyaw = np.arctan2(np.sin(pred[:, 2] - gt[:, 2]), np.cos(pred[:, 2] - gt[:, 2]))
+  d_pred = np.linalg.norm(pred[:, :2], axis=1)
+  d_gt = np.linalg.norm(gt[:, :2], axis=1)
+  moving = d_gt >= SCALE_MIN_MOTION_M
+  log2 = np.abs(np.log2(np.maximum(d_pred[moving], 1e-6) / d_gt[moving]))
+  return {"trans_err_m": float(np.mean(np.linalg.norm(pred[:, :2] - gt[:, :2], axis=1))),
+          "yaw_err_deg": float(np.degrees(np.mean(np.abs(dyaw)))),
+          "log2_scale_err": float(np.mean(log2)) if len(log2) else float("nan"),
+          "pairs": int(len(pred))}
+
+
 def predict_sequence(predict_fn: PredictFn, batches: Iterable[dict[str, np.ndarray]],
                      num_pairs: int, num_batches: int, desc: str = "") -> np.ndarray:
   """Runs `predict_fn` over ordered eval batches; returns f64[num_pairs, 3] (padding dropped)."""
@@ -112,6 +139,9 @@ def evaluate(cfg: config_lib.Config, predict_fn: PredictFn, tfrecord_root: str, 
                               cam0)
       seq_metrics[method] = metrics_lib.evaluate_trajectory(
           gt_cam0, cam0, cfg.eval.scale_segment_m, pose_frame="cam")
+      # Per-pair errors between consecutive evaluated frames (ground plane, no alignment).
+      planar = np.stack([r[:, 0, 3], r[:, 1, 3], np.arctan2(r[:, 1, 0], r[:, 0, 0])], -1)
+      seq_metrics[method]["pair"] = pair_errors(planar, data.rel_3dof)
       tracks[method] = est[:, :2, 3]
       sd = metrics_lib.scale_drift(gt_cam0, cam0, segment_m=cfg.eval.scale_segment_m)
       scales[method] = (np.asarray(sd["segment_path_m"]), np.asarray(sd["segment_log2"]))
@@ -121,8 +151,8 @@ def evaluate(cfg: config_lib.Config, predict_fn: PredictFn, tfrecord_root: str, 
                            f"sequence {sequence}: log2 scale factor per "
                            f"{cfg.eval.scale_segment_m:g} m of GT path")
     for method_metrics in seq_metrics.values():
-      for block in method_metrics.values():
-        block.update(frame_step=step, num_pairs=int(data.num_pairs))
+      for dof in ("3dof", "6dof"):
+        method_metrics[dof].update(frame_step=step, num_pairs=int(data.num_pairs))
     all_metrics[sequence] = seq_metrics
   _write_json(os.path.join(out_dir, "metrics.json"), all_metrics)
   _write_text(os.path.join(out_dir, "report.md"), report_markdown(all_metrics, cfg))
@@ -141,7 +171,7 @@ def report_markdown(all_metrics: dict[str, Any], cfg: config_lib.Config) -> str:
            "RTE / RRE: KITTI devkit (100-800 m, every 10th evaluated frame). ATE: mean translation "
            "error after SE(3) (and Sim(3), dagger) Umeyama alignment; RMSE in metrics.json. "
            f"D_scale: mean |log2(d / d_gt)| over consecutive {cfg.eval.scale_segment_m:g} m "
-           "stretches of GT path, d = straight-line displacement (paper eq. 6). "
+           "stretches of GT path, d = straight-line displacement (paper eq. 5). "
            "BEV-ODOM is never scale-aligned; * = scaled once by the first 10 m of GT.", ""]
   for sequence, seq_metrics in all_metrics.items():
     info = seq_metrics["bev_odom"]["6dof"]
@@ -161,6 +191,15 @@ def report_markdown(all_metrics: dict[str, Any], cfg: config_lib.Config) -> str:
                      f"{_fmt(m['ate_sim3_mean_m'])} | {_fmt(m['scale_drift'], 4)} | "
                      f"{_fmt(m['scale_drift_per_step'], 4)} |")
       lines.append("")
+    lines += ["**Per pair** (consecutive evaluated frames, ground plane, no alignment)", "",
+              "| method | translation error (m) | yaw error (deg) | abs log2 scale error |",
+              "|---|---|---|---|"]
+    for method in METHODS:
+      if method in seq_metrics:
+        m = seq_metrics[method]["pair"]
+        lines.append(f"| {_METHOD_TITLES[method]} | {_fmt(m['trans_err_m'], 3)} | "
+                     f"{_fmt(m['yaw_err_deg'], 3)} | {_fmt(m['log2_scale_err'], 3)} |")
+    lines.append("")
     lines += [f"![trajectory]({sequence}_trajectory.png) ![scale]({sequence}_scale.png)", ""]
   return "\n".join(lines) + "\n"
 

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import Any, Mapping
 
 import numpy as np
+
+from bevodom_jax import io_utils
 
 
 def _new_figure(figsize: tuple[float, float]):
@@ -19,18 +20,8 @@ def _new_figure(figsize: tuple[float, float]):
 
 
 def _save_atomic(fig, path: str | os.PathLike) -> None:
-  path = os.fspath(path)
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".png")
-  os.close(fd)
-  try:
+  with io_utils.atomic_path(path, suffix=".png") as tmp:
     fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.remove(tmp)
-    raise
 
 
 def _as_xy(xy: Any, what: str) -> np.ndarray:
@@ -91,3 +82,32 @@ def plot_scale_drift(path_png: str | os.PathLike, series: Mapping[str, tuple[Any
   if title:
     ax.set_title(title)
   _save_atomic(fig, path_png)
+
+
+def plot_learning_curves(path: str | os.PathLike, series: Mapping[str, list[dict]]) -> None:
+  """Held-out per-pair translation error and |log2 scale error| against training minutes.
+
+  `series`: variant -> rows with "minutes", "trans_err_m", "log2_scale_err" and the mean-motion
+  predictor's "mean_motion/trans_err_m", "mean_motion/log2_scale_err" (drawn dashed).
+  """
+  from matplotlib.figure import Figure
+  from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+  fig = Figure(figsize=(11, 4.2))
+  FigureCanvasAgg(fig)
+  axes = fig.subplots(1, 2)
+  for ax, key, title in ((axes[0], "trans_err_m", "per-pair translation error (m)"),
+                         (axes[1], "log2_scale_err", "per-pair |log2 scale error|")):
+    for index, (name, rows) in enumerate(series.items()):
+      color = f"C{index % 10}"
+      ax.plot([r["minutes"] for r in rows], [r[key] for r in rows], "-o", ms=3, color=color,
+              label=name)
+      if index == 0 and rows:
+        ax.axhline(rows[0][f"mean_motion/{key}"], color="0.4", ls="--", lw=1,
+                   label="mean-motion predictor")
+    ax.set_xlabel("training minutes")
+    ax.set_title(title)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+  axes[0].legend(fontsize=8)
+  _save_atomic(fig, path)

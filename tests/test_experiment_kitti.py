@@ -77,6 +77,9 @@ def test_metrics_json_equals_recomputation_from_the_written_files(smoke_run):
         assert got[f"{key}_rmse_m"] == pytest.approx(rmse, rel=1e-6, abs=1e-9), (method, key)
       drift = ref.scale_drift(g, e, segment_m=10.0)
       assert got["scale_drift"] == pytest.approx(drift["scale_drift"], rel=1e-6), (method, dof)
+    pair = metrics["09"][method]["pair"]
+    assert pair["pairs"] == len(gt) - 1
+    assert all(np.isfinite(pair[k]) for k in ("trans_err_m", "yaw_err_deg", "log2_scale_err"))
 
 
 @pytest.mark.slow

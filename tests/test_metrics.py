@@ -364,3 +364,19 @@ def test_plots_write_png(tmp_path, walk):
   assert sorted(f.name for f in tmp_path.iterdir()) == ["sub", "traj.png"]  # no temp left over
   with pytest.raises(ValueError, match="noisy"):
     plots.plot_trajectories(path, {"noisy": est[:, :3, 3]}, gt[:, :2, 3])
+
+
+def test_pair_errors_by_hand():
+  from bevodom_jax import evaluation
+  gt = np.array([[1.0, 0.0, 0.0], [2.0, 0.0, 0.1], [0.05, 0.0, 0.0]])
+  pred = np.array([[2.0, 0.0, 0.0], [1.0, 0.0, 0.1 + np.radians(2.0)], [0.5, 0.0, 0.0]])
+  got = evaluation.pair_errors(pred, gt)
+  assert got["trans_err_m"] == pytest.approx((1.0 + 1.0 + 0.45) / 3)
+  assert got["yaw_err_deg"] == pytest.approx(2.0 / 3)
+  # |log2(2 / 1)| = 1 and |log2(1 / 2)| = 1; the third pair (5 cm of GT motion) is left out.
+  assert got["log2_scale_err"] == pytest.approx(1.0)
+  assert got["pairs"] == 3
+  wrapped = evaluation.pair_errors(np.array([[1.0, 0, np.pi - 0.01]]), np.array([[1.0, 0, -np.pi + 0.01]]))
+  assert wrapped["yaw_err_deg"] == pytest.approx(np.degrees(0.02))
+  with pytest.raises(ValueError, match="pair_errors"):
+    evaluation.pair_errors(np.zeros((2, 3)), np.zeros((3, 3)))
