@@ -97,8 +97,8 @@ def test_new_splats_all_points_outside(splat):
 
 
 def test_all_splats_realistic_shape_match_twin_and_each_other():
-  """The CPU preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 40), C = 16, crop + halo 3."""
-  preset = kitti_presets.get_config("cpu")
+  """The cpu-resnet preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 40), C = 16, crop + halo 3."""
+  preset = kitti_presets.get_config("cpu-resnet")
   cfg = preset.model.lss
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
   K = geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)
@@ -146,7 +146,7 @@ def test_new_splats_gradients(splat, pitch):
 
 def test_cumsum_custom_backward_equals_segment_sum_gradient():
   """QuickCumsum's backward (each point gets its cell's gradient) at a realistic shape."""
-  preset = kitti_presets.get_config("cpu")
+  preset = kitti_presets.get_config("cpu-resnet")
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
   K = np.stack([geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)] * 2).astype(np.float32)
   cam_to_ego = np.stack([geometry.CAM_TO_EGO] * 2).astype(np.float32)
@@ -269,7 +269,7 @@ def test_every_form_real_shapes_composed_and_backward(impl):
 
 def test_lift_splat_then_every_correlation_form():
   """Composition as in the model: lift-splat (crop + halo) -> halo correlation / C, per form."""
-  preset = kitti_presets.get_config("cpu")
+  preset = kitti_presets.get_config("cpu-resnet")
   cfg = dataclasses.replace(preset.model.lss, context_channels=8)
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
   K = np.stack([geometry.resize_intrinsics(K_KITTI, KITTI_HW, image_hw)] * 4).astype(np.float32)

@@ -142,8 +142,8 @@ def test_lift_splat_small_matches_twin(splat, halo):
 
 
 def test_lift_splat_realistic_matmul_equals_segment_sum_equals_twin():
-  """The CPU preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 40), C = 16, crop 32 x 64 + halo 3."""
-  preset = kitti_presets.get_config("cpu")
+  """The cpu-resnet preset's geometry (96 x 320, stride 8 -> 12 x 40, D = 40), C = 16, crop 32 x 64 + halo 3."""
+  preset = kitti_presets.get_config("cpu-resnet")
   cfg = preset.model.lss
   image_hw, stride = preset.data.image_hw, preset.model.encoder.output_stride
   assert (image_hw, stride, cfg.num_depth_bins, cfg.crop_shape) == ((96, 320), 8, 40, (32, 64))

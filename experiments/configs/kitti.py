@@ -19,8 +19,8 @@ import dataclasses
 
 from bevodom_jax import config as config_lib
 
-PRESETS = ("cpu", "cpu-long", "smoke", "paper", "paper-crop24", "paper-crop16", "paper-bev256",
-           "paper-corr9")
+PRESETS = ("cpu", "cpu-long", "cpu-resnet", "smoke", "paper", "paper-crop24", "paper-crop16",
+           "paper-bev256", "paper-corr9")
 DEFAULT = "cpu"
 
 
@@ -46,6 +46,37 @@ def _cpu_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
   )
 
 
+def _compact_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
+  """The CPU network: compact stride-8 encoder, GroupNorm, the whole 48 x 64 BEV ahead."""
+  return _r(
+      m, norm="group",
+      encoder=_r(m.encoder, backbone="compact", base_width=32, output_stride=8),
+      # 0.8 m bins = one BEV cell (coarser bins leave BEV rows empty); 48 rows = 38.4 m ahead.
+      # Ground depth prior: road pixels start at their ground-plane depth, so the BEV holds the
+      # road texture where it lies from step 0 and the flow loss has something to match.
+      lss=_r(m.lss, depth_min_m=2.0, depth_max_m=40.4, depth_step_m=0.8, context_channels=32,
+             crop_x0=64, crop_y0=32, crop_shape=(48, 64), depth_prior="ground"),
+      correlation=_r(m.correlation, bev_conv_channels=32),
+      decoder=_r(m.decoder, conv_channels=(64, 64, 128, 128), conv_strides=(1, 2, 2, 2),
+                 input_batchnorm=False, mlp_width=256, head_width=64,
+                 identity_rotation_init=True),
+  )
+
+
+def _cpu_data(d: config_lib.DataConfig) -> config_lib.DataConfig:
+  # The synthetic test drives reach 14.6 m/s: every 2nd frame keeps each eval step within the
+  # 7 x 7 correlation range (+-2.4 m) and the 0-3 m training band (KITTI: 09:2, 10:3).
+  # Forward pairs only (the test direction): the sign of the motion need not be learned.
+  return _r(d, image_hw=(96, 320), synthetic_frames=0, rotation_min_deg=5.0,
+            eval_frame_step_overrides=("09:2", "10:2"), pair_direction="forward")
+
+
+def _cpu_train(t: config_lib.TrainConfig, steps: int, eval_every: int) -> config_lib.TrainConfig:
+  return _r(t, steps=steps, batch_size=8, learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000,
+            warmup_steps=100, grad_clip_norm=1.0, checkpoint_every=200, log_every=25,
+            eval_every=eval_every)
+
+
 def get_config(name: str = DEFAULT) -> config_lib.Config:
   base = paper()
   m = base.model
@@ -62,21 +93,14 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
   if name == "paper-corr9":
     return _r(base, name=name, model=_r(m, correlation=_r(m.correlation, max_shift=4)))
   if name in ("cpu", "cpu-long"):
-    cfg = _r(
-        base, name=name,
-        # The synthetic test drives reach 14.6 m/s: every 2nd frame keeps each eval step within
-        # the 7 x 7 correlation range (+-2.4 m) and the 0-3 m training band (KITTI: 09:2, 10:3).
-        # Forward pairs only (the test direction): the sign of the motion need not be learned.
-        data=_r(base.data, image_hw=(96, 320), synthetic_frames=0, rotation_min_deg=5.0,
-                eval_frame_step_overrides=("09:2", "10:2"), pair_direction="forward"),
-        model=_cpu_model(m),
-        # ~1 step/s at 8 pairs on the shared 2-core machine (0.6-1.3 s measured under load).
-        train=_r(base.train, steps=1000 if name == "cpu" else 4800, batch_size=8,
-                 learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000, warmup_steps=100,
-                 grad_clip_norm=1.0, checkpoint_every=200, log_every=25,
-                 eval_every=400 if name == "cpu" else 1000),
-    )
-    return cfg
+    # Dense supervision of the correlation from the GT pose (DESIGN.md, "Learning on CPU").
+    return _r(base, name=name, data=_cpu_data(base.data), model=_compact_model(m),
+              loss=_r(base.loss, flow_weight=1.0),
+              train=_cpu_train(base.train, 1000 if name == "cpu" else 4800,
+                               400 if name == "cpu" else 1000))
+  if name == "cpu-resnet":  # the paper's network family shrunk for the CPU (the former `cpu`)
+    return _r(base, name=name, data=_cpu_data(base.data), model=_cpu_model(m),
+              train=_cpu_train(base.train, 1000, 400))
   if name == "smoke":
     mm = _cpu_model(m)
     mm = _r(mm, encoder=_r(mm.encoder, base_width=8, fpn_channels=8, depth_net_channels=16),
