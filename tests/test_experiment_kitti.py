@@ -137,3 +137,32 @@ def test_test_sequence_without_poses(tmp_path):
               "--set", "data.train_sequences=00"], tmp_path)
   assert out.returncode == 2, out.stderr[-2000:]
   assert "poses/09.txt" in out.stderr and "Traceback" not in out.stderr
+
+
+def _run_learning(args, cwd, timeout=900):
+  env = dict(os.environ, PYTHONPATH=REPO)
+  env.pop("XLA_FLAGS", None)
+  return subprocess.run([sys.executable, "-m", "experiments.learning", *args], cwd=cwd, env=env,
+                        capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_learning_curves_on_the_smoke_world(smoke_run):
+  cwd, _ = smoke_run  # the smoke world and its TFRecords are cached there
+  out = _run_learning(["--config", "smoke", "--minutes", "0.02", "--held-out", "09",
+                       "--eval-every", "2", "--max-eval-pairs", "8", "--variant", "base",
+                       "--variant", "lr:train.learning_rate=3e-4", "--out", "learn"], cwd)
+  assert out.returncode == 0, out.stderr[-4000:]
+  rows = [json.loads(l) for l in open(os.path.join(cwd, "learn", "curves.jsonl"))]
+  assert {r["variant"] for r in rows} == {"base", "lr"}
+  for r in rows:
+    assert r["step"] == 0 or r["minutes"] > 0
+    for key in ("trans_err_m", "yaw_err_deg", "log2_scale_err"):
+      assert np.isfinite(r[key]) and np.isfinite(r[f"mean_motion/{key}"]), key
+  # The mean-motion level is a property of the held-out pairs, the same for every variant.
+  assert len({round(r["mean_motion/trans_err_m"], 9) for r in rows}) == 1
+  assert os.path.getsize(os.path.join(cwd, "learn", "learning.png")) > 0
+  table = open(os.path.join(cwd, "learn", "learning.md")).read()
+  assert "| base | 0 |" in table and "| lr |" in table
+  bad = _run_learning(["--config", "smoke", "--minutes", "1", "--variant", "nonsense"], cwd)
+  assert bad.returncode != 0 and "nonsense" in bad.stderr
