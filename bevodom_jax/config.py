@@ -137,7 +137,8 @@ class DecoderConfig:
   conv_channels: tuple[int, ...] = (64, 32, 8)
   conv_strides: tuple[int, ...] = (2, 1, 1)
   use_batchnorm: bool = True  # BN + LeakyReLU after each conv (the authors' `use_leakyrelu_bn`)
-  # BN over the correlation channels before the first conv (not in the authors' code; R§4 scale
+  # BN over the correlation channels before the first conv (not in the authors' code;
+  # docs/reference.md §4 scale
   # note: sum-pooled BEV cells make the correlation scale scene-dependent).
   input_batchnorm: bool = True
   mlp_width: int = 512

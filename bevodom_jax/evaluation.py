@@ -23,6 +23,7 @@ from bevodom_jax import config as config_lib
 from bevodom_jax import geometry
 from bevodom_jax import metrics as metrics_lib
 from bevodom_jax import plots
+from bevodom_jax import poses
 from bevodom_jax import trajectory_io
 
 METHODS = ("bev_odom", "classical", "mean_motion")
@@ -57,7 +58,7 @@ def pair_errors(pred_3dof: np.ndarray, gt_3dof: np.ndarray) -> dict[str, float]:
   if pred.shape != gt.shape or pred.ndim != 2 or pred.shape[1] != 3 or not len(pred):
     raise ValueError(f"pair_errors: expected two f[N, 3] arrays with N > 0, got {pred.shape} and "
                      f"{gt.shape}")
-  dyaw = np.arctan2(np.sin(pred[:, 2] - gt[:, 2]), np.cos(pred[:, 2] - gt[:, 2]))
+  dyaw = poses.wrap_yaw_atan2(pred[:, 2] - gt[:, 2])
   d_pred = np.linalg.norm(pred[:, :2], axis=1)
   d_gt = np.linalg.norm(gt[:, :2], axis=1)
   moving = d_gt >= SCALE_MIN_MOTION_M
@@ -140,8 +141,7 @@ def evaluate(cfg: config_lib.Config, predict_fn: PredictFn, tfrecord_root: str, 
       seq_metrics[method] = metrics_lib.evaluate_trajectory(
           gt_cam0, cam0, cfg.eval.scale_segment_m, pose_frame="cam")
       # Per-pair errors between consecutive evaluated frames (ground plane, no alignment).
-      planar = np.stack([r[:, 0, 3], r[:, 1, 3], np.arctan2(r[:, 1, 0], r[:, 0, 0])], -1)
-      seq_metrics[method]["pair"] = pair_errors(planar, data.rel_3dof)
+      seq_metrics[method]["pair"] = pair_errors(poses.se3_to_3dof(r), data.rel_3dof)
       tracks[method] = est[:, :2, 3]
       sd = metrics_lib.scale_drift(gt_cam0, cam0, segment_m=cfg.eval.scale_segment_m)
       scales[method] = (np.asarray(sd["segment_path_m"]), np.asarray(sd["segment_log2"]))

@@ -1,4 +1,5 @@
-"""Pose loss (paper eq. 4 / the authors' `pose_losses.py`, R§5.2) and pose helpers (jnp).
+"""Pose loss (paper eq. 4 / the authors' `pose_losses.py`, docs/reference.md §5.2) and pose helpers
+(jnp).
 
     L = mean_i |t_pred - t_gt| (2 entries) + alpha * rot,
     rot = mean |R_pred^T R_gt - I_2| (4 entries; "relative", authors' code) or

@@ -62,7 +62,8 @@ def chain_relative(rel: Any) -> np.ndarray:
   Args:
     rel: f64[M, 4, 4], `rel[k] = T_{k+1<-k}` (maps points of frame k into frame k+1).
   Returns:
-    f64[M+1, 4, 4] with `P_0 = I` and `P_{k+1} = P_k @ inv(T_{k+1<-k})` (R§7, the geometrically
+    f64[M+1, 4, 4] with `P_0 = I` and `P_{k+1} = P_k @ inv(T_{k+1<-k})` (docs/reference.md §7, the
+    geometrically
     correct order).
   """
   # General inverse: tolerates slightly non-orthonormal inputs.
@@ -70,7 +71,8 @@ def chain_relative(rel: Any) -> np.ndarray:
 
 
 def chain_relative_authors(rel: Any, *, include_identity: bool = True) -> np.ndarray:
-  """The authors' chaining quirk, `T_cum <- T_cum @ T_{k+1<-k}` (R§7), for comparison only.
+  """The authors' chaining quirk, `T_cum <- T_cum @ T_{k+1<-k}` (docs/reference.md §7), for
+  comparison only.
 
   This is the trajectory of the inverse increments, not a rigid transform of the true one. The
   authors write N poses for N pairs (no identity first); `include_identity=True` prepends I so
@@ -119,7 +121,8 @@ def kitti_rte_rre(gt: Any, est: Any, *, step: int = 10,
   path distance is strictly greater than `dist[first] + L` (segments that run past the end are
   dropped); error = inv(inv(est_f) est_l) @ (inv(gt_f) gt_l); t_err = |e_t| / L,
   r_err = angle(e_R) / L; pooled mean over every (first, L) pair. RTE is reported in % (x100) and
-  RRE in deg per 100 m (x100 x 180/pi), as the authors (R§7) -- a mean, not an RMSE.
+  RRE in deg per 100 m (x100 x 180/pi), as the authors (docs/reference.md §7) -- a mean, not an
+  RMSE.
 
   Args:
     gt, est: f64[N, 4, 4] absolute poses.
@@ -308,7 +311,7 @@ def planar_3dof(poses: Any) -> np.ndarray:
   """Project poses to the ground plane: keep x, y and the ZYX-Euler yaw; roll, pitch, z = 0.
 
   The poses must be in a z-up convention (ego axes, DESIGN.md); this is the authors' 3-DoF GT
-  (R§1.2).
+  (docs/reference.md §1.2).
 
   Args:
     poses: f64[N, 4, 4].

@@ -179,7 +179,7 @@ def se3_to_3dof(T: Any):
 def planar_se3(T: Any):
   """(xp) T [..., 4, 4] projected to the ground plane, as f[..., 4, 4] (roll, pitch, z = 0).
 
-  `se3_from_xyyaw(se3_to_3dof(T))`: the authors' 3-DoF ground truth (R§1.2).
+  `se3_from_xyyaw(se3_to_3dof(T))`: the authors' 3-DoF ground truth (docs/reference.md §1.2).
   """
   return se3_from_xyyaw(se3_to_3dof(T))
 
@@ -239,7 +239,8 @@ def relative_from_absolute(poses: Any):
 def chain_relative(rel: Any) -> np.ndarray:
   """Absolute poses f64[M+1, 4, 4] from relative ones f64[M, 4, 4], identity first.
 
-  `rel[k] = T_{k+1<-k}`; `P_0 = I` and `P_{k+1} = P_k @ inv(T_{k+1<-k})` (R§7, the geometrically
+  `rel[k] = T_{k+1<-k}`; `P_0 = I` and `P_{k+1} = P_k @ inv(T_{k+1<-k})` (docs/reference.md §7, the
+  geometrically
   correct order). The general matrix inverse is used, so slightly non-rigid inputs are fine.
   Inverse of `relative_from_absolute` for a trajectory that starts at the identity.
   """

@@ -68,7 +68,8 @@ def make_lr_schedule(train_cfg: config_lib.TrainConfig) -> optax.Schedule:
   """lr(step) = learning_rate * min(1, (step + 1) / warmup_steps) * lr_decay ** (step / lr_decay_steps).
 
   Linear warmup (the first update already uses lr / warmup_steps), then the continuous
-  exponential decay of R§6 (the authors' per-epoch `ExponentialLR(0.95)` with epochs counted as
+  exponential decay of docs/reference.md §6 (the authors' per-epoch `ExponentialLR(0.95)` with
+  epochs counted as
   `lr_decay_steps` steps, not staircased).
   """
   if train_cfg.lr_decay_steps < 1:
@@ -91,7 +92,7 @@ def make_lr_schedule(train_cfg: config_lib.TrainConfig) -> optax.Schedule:
 
 
 def make_optimizer(train_cfg: config_lib.TrainConfig) -> optax.GradientTransformation:
-  """R§6: `chain([clip_by_global_norm], add_decayed_weights(wd), adam(schedule))`.
+  """docs/reference.md §6: `chain([clip_by_global_norm], add_decayed_weights(wd), adam(schedule))`.
 
   Coupled L2 (torch `Adam(weight_decay=...)`: the decay term goes through Adam's moments), not
   AdamW; applied to every parameter as torch does. Clipping (on the raw gradients, as

@@ -4,7 +4,8 @@ The authors' rule (docs/reference.md §6): per frame i, a list of frames within 
 ("nearby") and a list of large-rotation frames; idx1 is drawn over frames that have a candidate,
 idx2 from the rotation list with probability p when both lists are non-empty, else from whichever
 is non-empty. Their pickled lists are not released, so they are rebuilt here from the planar GT.
-Evaluation pairs are consecutive pairs of the sequence subsampled every `step` frames (R§7).
+Evaluation pairs are consecutive pairs of the sequence subsampled every `step` frames
+(docs/reference.md §7).
 """
 
 from __future__ import annotations

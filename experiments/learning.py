@@ -35,6 +35,7 @@ from bevodom_jax import config as config_lib  # noqa: E402
 from bevodom_jax import evaluation  # noqa: E402
 from bevodom_jax import inference  # noqa: E402
 from bevodom_jax import input_pipeline  # noqa: E402
+from bevodom_jax import io_utils  # noqa: E402
 from bevodom_jax import plots  # noqa: E402
 from bevodom_jax import sharding as sharding_lib  # noqa: E402
 from bevodom_jax import train as train_lib  # noqa: E402
@@ -202,10 +203,7 @@ def write_outputs(out: str, rows: list[dict], command: str) -> None:
         f"{r['trans_err_m']:.3f} | {r['mean_motion/trans_err_m']:.3f} | {r['yaw_err_deg']:.2f} | "
         f"{r['mean_motion/yaw_err_deg']:.2f} | {r['log2_scale_err']:.3f} | "
         f"{r['mean_motion/log2_scale_err']:.3f} |")
-  tmp = os.path.join(out, ".learning.md.tmp")
-  with open(tmp, "w") as f:
-    f.write("\n".join(lines) + "\n")
-  os.replace(tmp, os.path.join(out, "learning.md"))
+  io_utils.write_atomic(os.path.join(out, "learning.md"), "\n".join(lines) + "\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

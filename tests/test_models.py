@@ -17,7 +17,8 @@ from bevodom_jax import models
 from bevodom_jax.reference import deform_conv as ref_deform_conv
 from experiments.configs import kitti as kitti_configs
 
-# KITTI-like camera (R§1.2) scaled to the network input; cam_to_ego as in DESIGN.md.
+# KITTI-like camera (docs/reference.md §1.2) scaled to the network input; cam_to_ego as in
+# DESIGN.md.
 CAM_TO_EGO = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], np.float32)
 
 
@@ -80,7 +81,8 @@ def test_fpn_rejects_bad_stride_and_level_sizes():
 
 
 def test_paper_forward_shapes_traced():
-  """`paper` preset at batch 2, traced only (R§9 shapes in channels-last layout)."""
+  """`paper` preset at batch 2, traced only (docs/reference.md §9 shapes in channels-last
+  layout)."""
   cfg = kitti_configs.get_config("paper")
   model = models.build_model(cfg.model)
   batch = 2
@@ -221,7 +223,7 @@ def test_camera_vector_by_hand():
 @pytest.mark.parametrize("use_camera_se", [True, False])
 def test_camera_se_changes_features_with_K(use_camera_se):
   """Same image features, different fx: the outputs differ iff the camera SE is on, also in train
-  mode where the authors' BatchNorm1d zeroed the camera input (R§2.2)."""
+  mode where the authors' BatchNorm1d zeroed the camera input (docs/reference.md §2.2)."""
   net = models.DepthNet((32, 48), depth_bins=5, context_channels=3, mid_channels=8,
                         num_depth_blocks=1, use_aspp=False, dcn="grouped",
                         use_camera_se=use_camera_se)

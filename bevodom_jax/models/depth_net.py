@@ -1,4 +1,4 @@
-"""BEVDepth DepthNet (R§2.2): depth logits and context features from the FPN map.
+"""BEVDepth DepthNet (docs/reference.md §2.2): depth logits and context features from the FPN map.
 
     x -> reduce conv 3x3 (+bias) + BN + ReLU                         [B, h, w, M]
       -> context: camera SE -> 1x1 conv (+bias) -> context_channels   [B, h, w, C]
@@ -6,7 +6,8 @@
                   -> 1x1 conv (+bias) -> D logits                     [B, h, w, D]
 
 Camera SE (paper eq. 1): gate = sigmoid(W2 relu(W1 MLP(cam))), out = x * gate, one MLP + SE per
-branch. Deviation (R§2.2 gotcha): the authors feed [fx, fy, cx, cy, ida, bda, sensor2ego] through
+branch. Deviation (docs/reference.md §2.2 gotcha): the authors feed [fx, fy, cx, cy, ida, bda,
+sensor2ego] through
 BatchNorm1d, which zeroes it when every sample has the same camera, so their SE is a learned
 constant gate. Here the camera vector is fixed and hand-normalised (`camera_vector`), no BN over
 the batch, so the gate really depends on the camera.

@@ -1,4 +1,5 @@
-"""SECOND-FPN neck (mmdet3d `SECONDFPN`, R§2.1): C2..C5 -> one map at the output stride.
+"""SECOND-FPN neck (mmdet3d `SECONDFPN`, docs/reference.md §2.1): C2..C5 -> one map at the output
+stride.
 
 Per level, a bias-free conv (downsampling, kernel = stride) or conv-transpose (upsampling,
 kernel = stride) brings the level to `output_stride`, then BN(eps 1e-3, flax momentum 0.99 =

@@ -1,7 +1,8 @@
-"""Pose decoder (R§5.1 reconstruction of the v1 "CNNs + MLPs" head).
+"""Pose decoder (docs/reference.md §5.1 reconstruction of the v1 "CNNs + MLPs" head).
 
     corr [B, X, Y, K] -> [input BN] -> convs 3x3 (replicate padding, strides conv_strides,
-    N + LeakyReLU(0.01) if use_batchnorm else ReLU; N = BatchNorm, or GroupNorm for norm="group") -> flatten -> Dense(mlp_width) LeakyReLU
+    N + LeakyReLU(0.01) if use_batchnorm else ReLU; N = BatchNorm, or GroupNorm for
+    norm="group") -> flatten -> Dense(mlp_width) LeakyReLU
     -> trans head: Dense(head_width) LeakyReLU Dense(2) -> tanh * max_dist_m         -> xy
     -> rot head:   Dense(head_width) LeakyReLU Dense(2) -> tanh -> L2-normalise      -> cossin
 
@@ -69,7 +70,7 @@ class PoseDecoder(nn.Module):
     x = corr.astype(self.dtype)
     if self.input_batchnorm:
       # Correlation values are sums of products of sum-pooled BEV cells; their scale varies by
-      # orders of magnitude with the scene (R§4 scale note).
+      # orders of magnitude with the scene (docs/reference.md §4 scale note).
       x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
                        dtype=self.dtype, axis_name=self.bn_axis_name, name="input_bn")(x)
     for index, (features, stride) in enumerate(zip(self.conv_channels, self.conv_strides)):

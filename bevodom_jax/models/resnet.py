@@ -1,12 +1,14 @@
 """ResNet-18/34/50 trunks (Flax Linen) returning the four stage outputs C2..C5.
 
-torchvision/mmdet layout (R§2.1): 7x7/2 stem conv + BN + ReLU + 3x3/2 max pool, then 4 stages at
+torchvision/mmdet layout (docs/reference.md §2.1): 7x7/2 stem conv + BN + ReLU + 3x3/2 max pool,
+then 4 stages at
 strides 4, 8, 16, 32. ResNet-18/34 use `BasicBlock`; ResNet-50 uses the pytorch-style `Bottleneck`
 (stride on the 3x3 conv). Padding is torch-style symmetric `k // 2` on each side, which gives
 h = ceil(H / stride) at every stage (the same sizes as 'SAME') and keeps the shortcut (1x1/2) and
 the main branch (3x3/2) sampling the same input pixels (flax 'SAME' pads (0, 1) on even sizes and
 shifts the 3x3 by one pixel against the 1x1). Convs: He-normal fan-out init (torchvision), no bias;
-BN: eps 1e-5, flax momentum 0.9 (= 1 - torch momentum 0.1, R§8.15); params float32, compute in
+BN: eps 1e-5, flax momentum 0.9 (= 1 - torch momentum 0.1, docs/reference.md §8.15); params
+float32, compute in
 `dtype`.
 """
 

@@ -1,4 +1,5 @@
-"""NumPy twin of the pose-decoder post-processing (R§5.1; the authors' model.py:304-322).
+"""NumPy twin of the pose-decoder post-processing (docs/reference.md §5.1; the authors'
+model.py:304-322).
 
 trans = tanh(raw) * max_dis; rot = F.normalize(tanh(raw)) (x / max(||x||, 1e-12));
 T = [[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]].

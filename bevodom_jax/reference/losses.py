@@ -1,4 +1,5 @@
-"""NumPy twin of `bevodom_jax.losses` (loops, float64), written from the definitions in R§5.2."""
+"""NumPy twin of `bevodom_jax.losses` (loops, float64), written from the definitions in
+docs/reference.md §5.2."""
 
 from __future__ import annotations
 
