@@ -152,6 +152,14 @@ class DecoderConfig:
   # > 0: the decoder reads softmax(corr / T) over the shifts of each cell (a per-cell matching
   # distribution, what the flow loss supervises) instead of the raw correlation. 0: raw (paper).
   input_softmax_temperature: float = 0.0
+  # How the pose is read out of the correlation volume: "mlp" (the convs + MLP above, paper) or
+  # "flow_fit" (no parameters: soft-argmax shift per cell, then a weighted rigid fit over the
+  # crop's cells, models/flow_fit.py; DESIGN.md "Pose from the flow").
+  readout: str = "mlp"
+  # Soft-argmax temperature of "flow_fit"; keep it equal to loss.flow_temperature, so that the
+  # fit reads the expectation of the distribution the flow loss trains.
+  flow_fit_temperature: float = 0.1
+  flow_fit_robust_iters: int = 2  # Cauchy re-weightings (scale: one cell) after the first fit
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from bevodom_jax import config as config_lib
+from bevodom_jax import lss
 
 ROTATION_FORMS = ("relative", "absolute")
 
@@ -102,10 +103,7 @@ def flow_targets(rel_3dof: jax.Array, lss_cfg: config_lib.LSSConfig) -> jax.Arra
     matches shift (dx, dy) is (dx + r) (2r + 1) + (dy + r) (`correlation.displacements`).
   """
   cell = lss_cfg.cell_m
-  num_x, num_y = lss_cfg.crop_shape
-  px = lss_cfg.grid_min_m[0] + (lss_cfg.crop_x0 + jnp.arange(num_x, dtype=jnp.float32) + 0.5) * cell
-  py = lss_cfg.grid_min_m[1] + (lss_cfg.crop_y0 + jnp.arange(num_y, dtype=jnp.float32) + 0.5) * cell
-  px, py = jnp.meshgrid(px, py, indexing="ij")  # [X, Y]
+  px, py = lss.crop_cell_centres(lss_cfg)  # [X, Y]
   rel = rel_3dof.astype(jnp.float32)
   tx, ty = rel[:, 0, None, None], rel[:, 1, None, None]
   c, s = jnp.cos(rel[:, 2])[:, None, None], jnp.sin(rel[:, 2])[:, None, None]

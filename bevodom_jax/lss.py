@@ -98,6 +98,16 @@ def bev_window(lss_cfg, halo: int = 0) -> tuple[int, int, int, int]:
   return lss_cfg.crop_x0 - halo, lss_cfg.crop_y0 - halo, crop_x + 2 * halo, crop_y + 2 * halo
 
 
+def crop_cell_centres(lss_cfg) -> tuple[jax.Array, jax.Array]:
+  """Ego (x, y) in metres of the centre of every crop cell, f32[X, Y] each (X, Y = crop_shape):
+  x forward from grid_min_m[0] + (crop_x0 + i + 0.5) cell_m, y left likewise."""
+  cell = lss_cfg.cell_m
+  num_x, num_y = lss_cfg.crop_shape
+  px = lss_cfg.grid_min_m[0] + (lss_cfg.crop_x0 + jnp.arange(num_x, dtype=jnp.float32) + 0.5) * cell
+  py = lss_cfg.grid_min_m[1] + (lss_cfg.crop_y0 + jnp.arange(num_y, dtype=jnp.float32) + 0.5) * cell
+  return tuple(jnp.meshgrid(px, py, indexing="ij"))
+
+
 def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int], stride: int,
                  lss_cfg, halo: int = 0) -> jax.Array:
   """Cell of every frustum point in the (halo-widened) crop window.

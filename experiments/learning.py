@@ -51,6 +51,8 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "flow-l2": ("model.correlation.feature_norm=l2", "model.correlation.normalize=false"),
     "batchnorm": ("model.norm=batch",),
     "pairs-both": ("data.pair_direction=both",),
+    "flow-fit": ("model.decoder.readout=flow_fit",),
+    "mlp": ("model.decoder.readout=mlp",),
 }
 
 

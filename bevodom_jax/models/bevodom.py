@@ -7,7 +7,8 @@
       to_bev:    lss.lift_splat (float32) [-> 3x3 conv + norm] [-> L2 per cell]
                                                      -> BEV [2B, X + 2r', Y + 2r', C]
       correlate: F1 = frame t, F2 = frame t+1 -> correlation (float32) [B, X, Y, (2r + 1)^2] [/ C]
-      decode:    PoseDecoder -> {"xy", "cossin"}
+      decode:    PoseDecoder (readout "mlp") or flow_fit.flow_fit_pose ("flow_fit")
+                 -> {"xy", "cossin"}
 
 `BEVOdom.__call__` is the composition of the four stage methods; each can be run on its own with
 `model.apply(stage_variables(variables, "encode"), ..., method="encode")` (the benchmark's model
@@ -29,6 +30,7 @@ from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import lss
 from bevodom_jax.models.compact import OUTPUT_STRIDE as COMPACT_STRIDE
 from bevodom_jax.models.compact import CompactEncoder
+from bevodom_jax.models import flow_fit
 from bevodom_jax.models.depth_net import DepthNet
 from bevodom_jax.models.fpn import SecondFPN
 from bevodom_jax.models.pose_decoder import PoseDecoder
@@ -36,6 +38,7 @@ from bevodom_jax.models.resnet import ResNet, conv, norm_layer
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 FEATURE_NORMS = ("none", "l2")
+READOUTS = ("mlp", "flow_fit")
 L2_EPS = 1e-6
 
 # The stage methods of `BEVOdom`, in the order `__call__` composes them, and the top-level
@@ -219,7 +222,7 @@ class BEVOdom(nn.Module):
     encode(frames f32[2B, H, W, 3], K2, cam_to_ego2, *, train) -> (depth_probs, context)
     to_bev(depth_probs, context, K2, cam_to_ego2, *, image_hw, train) -> (bev, occupied)
     correlate(bev, occupied=None, *, impl=None) -> (corr, corr_valid or None)
-    decode(corr, *, train) -> pose
+    decode(corr, corr_valid=None, *, train) -> pose
   The stages' submodules share this module's scope, so the variable tree is flat: backbone, neck,
   depth_net (ResNet family) or encoder (compact), bev_conv, bev_norm (with a BEV conv), decoder.
   """
@@ -234,6 +237,10 @@ class BEVOdom(nn.Module):
     nn.share_scope(self, self.image_encoder)
     nn.share_scope(self, self.bev_encoder)
     dec = self.cfg.decoder
+    if dec.readout not in READOUTS:
+      raise ValueError(f"model.decoder.readout: expected one of {READOUTS}, got {dec.readout!r}")
+    if dec.readout == "flow_fit":
+      return  # no parameters
     self.decoder = PoseDecoder(dec.conv_channels, dec.conv_strides, dec.use_batchnorm,
                                dec.input_batchnorm, dec.mlp_width, dec.head_width,
                                dec.max_dist_m, dtype=compute_dtype(self.cfg.dtype),
@@ -260,8 +267,14 @@ class BEVOdom(nn.Module):
     `correlate_pairs`."""
     return correlate_pairs(self.cfg.correlation, bev, occupied, impl=impl)
 
-  def decode(self, corr: jax.Array, *, train: bool) -> dict:
-    """corr f32[B, X, Y, K] -> {"xy": f32[B, 2], "cossin": f32[B, 2]}."""
+  def decode(self, corr: jax.Array, corr_valid: jax.Array | None = None, *, train: bool) -> dict:
+    """corr f32[B, X, Y, K] (+ corr_valid, read by readout "flow_fit") -> {"xy": f32[B, 2],
+    "cossin": f32[B, 2]}."""
+    dec = self.cfg.decoder
+    if dec.readout == "flow_fit":
+      return flow_fit.flow_fit_pose(corr, corr_valid, self.cfg.lss, self.cfg.correlation.max_shift,
+                                    temperature=dec.flow_fit_temperature,
+                                    robust_iters=dec.flow_fit_robust_iters)
     return self.decoder(corr, train=train)
 
   def __call__(self, images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
@@ -280,7 +293,7 @@ class BEVOdom(nn.Module):
     bev, occupied = self.to_bev(depth_probs, context, K2, cam_to_ego2, image_hw=(height, width),
                                 train=train)
     corr, corr_valid = self.correlate(bev, occupied)
-    pose = self.decode(corr, train=train)
+    pose = self.decode(corr, corr_valid, train=train)
     aux = {
         "depth_probs": depth_probs.reshape(batch, 2, *depth_probs.shape[1:]),
         "context": context.reshape(batch, 2, *context.shape[1:]),

@@ -115,3 +115,50 @@ def correlation_flow_loss(corr, corr_valid, flow, max_shift, temperature, epe_we
   ce, epe = ce_sum / count, epe_sum / count
   return ce + epe_weight * epe, {"flow_ce": ce, "flow_epe_cells": epe,
                                  "flow_cells": cells / (batch * num_x * num_y)}
+
+
+def flow_fit_pose(corr, corr_valid, centres_xy, cell_m: float, max_shift: int,
+                  temperature: float, robust_iters: int):
+  """Twin of `models.flow_fit.flow_fit_pose`, one example and one cell at a time; the rigid fit
+  by the SVD form (Kabsch) instead of the closed 2-D angle.
+
+  corr, corr_valid: [B, X, Y, K]; centres_xy: [X, Y, 2] crop cell centres (metres).
+  Returns [B, 4] (x, y, cos yaw, sin yaw) of T_{t+1<-t}, with q ~ R^T (p - t).
+  """
+  corr = np.asarray(corr, np.float64)
+  valid = np.ones_like(corr) if corr_valid is None else np.asarray(corr_valid, np.float64)
+  r = max_shift
+  shifts = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)]
+  batch, num_x, num_y, _ = corr.shape
+  out = np.zeros((batch, 4))
+  for b in range(batch):
+    ps, qs, ws = [], [], []
+    for i in range(num_x):
+      for j in range(num_y):
+        ok = [k for k in range(len(shifts)) if valid[b, i, j, k] > 0]
+        if not ok:
+          continue  # weight 0
+        top = max(corr[b, i, j, k] / temperature for k in ok)
+        e = {k: math.exp(corr[b, i, j, k] / temperature - top) for k in ok}
+        z = sum(e.values())
+        fx = sum(e[k] / z * shifts[k][0] for k in ok)
+        fy = sum(e[k] / z * shifts[k][1] for k in ok)
+        p = np.array(centres_xy[i, j], np.float64)
+        ps.append(p)
+        qs.append(p + cell_m * np.array([fx, fy]))
+        ws.append(max(e.values()) / z * len(ok) / len(shifts))
+    ps, qs, ws = np.array(ps), np.array(qs), np.array(ws)
+    weights = ws.copy()
+    for it in range(robust_iters + 1):
+      mp = (weights[:, None] * ps).sum(0) / weights.sum()
+      mq = (weights[:, None] * qs).sum(0) / weights.sum()
+      h = sum(weights[n] * np.outer(ps[n] - mp, qs[n] - mq) for n in range(len(ws)))
+      u, _, vt = np.linalg.svd(h)
+      a = vt.T @ np.diag([1.0, np.linalg.det(vt.T @ u.T)]) @ u.T  # q - mq ~ A (p - mp), A = R^T
+      rot = a.T
+      t = mp - rot @ mq
+      if it < robust_iters:
+        res = np.array([np.linalg.norm(a @ (ps[n] - t) - qs[n]) for n in range(len(ws))])
+        weights = ws / (1.0 + (res / cell_m) ** 2)
+    out[b] = [t[0], t[1], rot[0, 0], rot[1, 0]]
+  return out

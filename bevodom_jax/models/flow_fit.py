@@ -1,0 +1,113 @@
+"""Pose read-out by a weighted rigid fit of the correlation's per-cell flow (not in BEV-ODOM v1).
+
+    corr [B, X, Y, K] --softmax(corr / T) over the valid shifts--> expected shift per cell (cells)
+    crop cell centres p (ego t) + shift -> q (where p's content sits in ego t+1)
+    weighted 2-D Procrustes of q ~ R^T (p - t) (+ robust re-weighting) -> (x, y, yaw) T_{t+1<-t}
+
+Why (DESIGN.md, "Pose from the flow"): with the dense flow loss the correlation learns the
+per-cell shift within a few hundred CPU steps, while the MLP decoder of the paper needs far more
+steps to read a metric motion out of the 49-channel volume. Every cell in the ground plane moves
+by the same rigid motion, so a least-squares fit over thousands of cells reads it out with no
+parameters to learn; the L1 pose loss still trains the encoder through it. The MLP decoder
+(`decoder.readout="mlp"`) stays the paper's default.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from bevodom_jax import lss
+
+# Keeps the fit defined when no cell carries weight (all-empty BEV): 1e-6 of a single cell.
+WEIGHT_EPS = 1e-6
+NORM_EPS = 1e-12
+
+
+def expected_flow(corr: jax.Array, corr_valid: jax.Array | None, max_shift: int,
+                  temperature: float) -> tuple[jax.Array, jax.Array]:
+  """Soft-argmax shift of each cell over the shifts whose two cells both hold features.
+
+  Args:
+    corr: f32[B, X, Y, K], K = (2r + 1)^2, channel (dx + r) (2r + 1) + (dy + r).
+    corr_valid: f32[B, X, Y, K] 1 where both cells of the shift pooled frustum points; None: all.
+  Returns:
+    (flow f32[B, X, Y, 2] expected (dx, dy) in cells, weight f32[B, X, Y]): weight = peak
+    probability x the fraction of valid shifts (0 for a cell with none).
+  """
+  r = max_shift
+  if corr.shape[-1] != (2 * r + 1) ** 2:
+    raise ValueError(f"flow_fit: corr has {corr.shape[-1]} channels, expected (2r + 1)^2 = "
+                     f"{(2 * r + 1) ** 2} for r = {r}")
+  logits = corr.astype(jnp.float32) / temperature
+  if corr_valid is None:
+    valid = jnp.ones_like(logits)
+  else:
+    valid = corr_valid.astype(jnp.float32)
+  # Invalid shifts get no mass; a cell with no valid shift gets a uniform (ignored) distribution.
+  logits = jnp.where(valid > 0, logits, -1e9)
+  probs = jax.nn.softmax(logits, axis=-1)
+  shifts = jnp.arange(-r, r + 1, dtype=jnp.float32)
+  kx = jnp.repeat(shifts, 2 * r + 1)  # channel -> dx
+  ky = jnp.tile(shifts, 2 * r + 1)  # channel -> dy
+  flow = jnp.stack([jnp.sum(probs * kx, -1), jnp.sum(probs * ky, -1)], axis=-1)
+  weight = jnp.max(probs, axis=-1) * jnp.mean(valid, axis=-1)
+  return flow, weight
+
+
+def fit_planar_motion(p: jax.Array, q: jax.Array, weight: jax.Array) -> jax.Array:
+  """Weighted least-squares rigid motion (x, y, yaw) with q ~ R(yaw)^T (p - t).
+
+  Args:
+    p, q: f32[B, N, 2] points in ego t and the same points in ego t+1 (metres).
+    weight: f32[B, N] >= 0.
+  Returns:
+    f32[B, 4] (x, y, cos yaw, sin yaw): the motion T_{t+1<-t} of the GT convention. Closed form:
+    with centroids mp, mq and centred a, b, the rotation A = R^T that best maps a to b has angle
+    atan2(sum w (a x b), sum w (a . b)); then t = mp - R mq.
+  """
+  w = weight.astype(jnp.float32)[..., None]  # [B, N, 1]
+  total = jnp.sum(w, axis=1) + WEIGHT_EPS  # [B, 1]
+  mp = jnp.sum(w * p, axis=1) / total  # [B, 2]
+  mq = jnp.sum(w * q, axis=1) / total
+  a = p - mp[:, None]
+  b = q - mq[:, None]
+  dot = jnp.sum(w[..., 0] * (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]), axis=1)  # [B]
+  cross = jnp.sum(w[..., 0] * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]), axis=1)
+  norm = jnp.sqrt(dot * dot + cross * cross + NORM_EPS)
+  # A = R^T rotates by -yaw: cos yaw = dot / norm, sin yaw = -cross / norm.
+  c, s = dot / norm, -cross / norm
+  tx = mp[:, 0] - (c * mq[:, 0] - s * mq[:, 1])
+  ty = mp[:, 1] - (s * mq[:, 0] + c * mq[:, 1])
+  return jnp.stack([tx, ty, c, s], axis=-1)
+
+
+def residual_reweight(p: jax.Array, q: jax.Array, weight: jax.Array, motion: jax.Array,
+                      scale_m: float) -> jax.Array:
+  """Cauchy re-weighting: weight / (1 + (|q - R^T (p - t)| / scale_m)^2)."""
+  tx, ty, c, s = (motion[:, i, None] for i in range(4))
+  dx, dy = p[..., 0] - tx, p[..., 1] - ty
+  res_x = c * dx + s * dy - q[..., 0]
+  res_y = -s * dx + c * dy - q[..., 1]
+  return weight / (1.0 + (res_x * res_x + res_y * res_y) / (scale_m * scale_m))
+
+
+def flow_fit_pose(corr: jax.Array, corr_valid: jax.Array | None, lss_cfg, max_shift: int, *,
+                  temperature: float, robust_iters: int) -> dict:
+  """corr f32[B, X, Y, K] (+ corr_valid) -> {"xy": f32[B, 2], "cossin": f32[B, 2]} T_{t+1<-t}.
+
+  `robust_iters` Cauchy re-weightings (scale: one cell) follow the first fit; gradients flow
+  through every step into the correlation.
+  """
+  if corr.shape[1:3] != tuple(lss_cfg.crop_shape):
+    raise ValueError(f"flow_fit: corr cells {corr.shape[1:3]} != crop_shape {lss_cfg.crop_shape}")
+  batch = corr.shape[0]
+  flow, weight = expected_flow(corr, corr_valid, max_shift, temperature)
+  px, py = lss.crop_cell_centres(lss_cfg)  # [X, Y]
+  p = jnp.broadcast_to(jnp.stack([px, py], -1).reshape(1, -1, 2), (batch, px.size, 2))
+  q = p + flow.reshape(batch, -1, 2) * lss_cfg.cell_m
+  weight = weight.reshape(batch, -1)
+  motion = fit_planar_motion(p, q, weight)
+  for _ in range(robust_iters):
+    motion = fit_planar_motion(p, q, residual_reweight(p, q, weight, motion, lss_cfg.cell_m))
+  return {"xy": motion[:, :2], "cossin": motion[:, 2:]}
