@@ -339,7 +339,7 @@ def test_resume_atomic_and_parameter_check(tmp_path, monkeypatch):
   def crash(*args, **kwargs):
     raise KeyboardInterrupt
 
-  monkeypatch.setattr(S, "_finalise", crash)
+  monkeypatch.setattr("data_prep.world.generate._finalise", crash)
   with pytest.raises(KeyboardInterrupt):
     S.generate(out, ["02"], frames=3, workers=1, progress=False, _image_size=(155, 47))
   monkeypatch.undo()
