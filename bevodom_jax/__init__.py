@@ -1,6 +1,28 @@
 """bevodom_jax: BEV-ODOM (metric-scale monocular visual odometry through a BEV) in JAX/Flax.
 
-Importing this package never imports TensorFlow; `bevodom_jax.input_pipeline` does, lazily.
+Image -> trajectory, one file per step (each folder is one stage; read them in this order):
+
+  KITTI-layout folder -> TFRecords    data_prep/kitti.py (reader: data_prep/kitti_layout.py)
+  record layout, manifest             bevodom_jax/data/example_spec.py
+  TFRecords -> batches of pairs       bevodom_jax/data/input_pipeline.py
+  image -> depth bins, context        bevodom_jax/models/ (resnet, fpn, depth_net or compact)
+  pixels -> rays -> BEV cells         bevodom_jax/geometry.py
+  lift-splat into the BEV             bevodom_jax/lss.py
+  correlation of the two BEVs         bevodom_jax/correlation.py
+  correlation -> relative pose        bevodom_jax/models/pose_decoder.py (or models/flow_fit.py)
+  the model's wiring of those steps   bevodom_jax/models/bevodom.py
+  loss                                bevodom_jax/train/losses.py
+  train step, training loop           bevodom_jax/train/step.py, bevodom_jax/train/loop.py
+  state -> per-pair poses             bevodom_jax/eval/inference.py
+  pairs -> trajectory (chaining)      bevodom_jax/poses.py (`chain_relative`)
+  trajectory -> metrics, report       bevodom_jax/eval/metrics.py, bevodom_jax/eval/evaluation.py
+
+Shared by every stage: `config` (the config schema), `poses` (rig, yaw, SE(2)/SE(3), relative
+motion), `geometry`, `io_utils` (atomic writes). `bevodom_jax/reference/` holds the NumPy twins the
+tests compare against; `bevodom_jax/bench/` the benchmark. Entry points: `python -m
+experiments.kitti` (end to end), `python -m experiments.benchmark`, `python -m data_prep.kitti`.
+
+Importing this package never imports TensorFlow; `bevodom_jax.data.input_pipeline` does, lazily.
 """
 
 import os as _os

@@ -10,6 +10,7 @@ the paper's defaults and the override machinery.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import types
 import typing
@@ -210,7 +211,7 @@ class TrainConfig:
   eval_every: int = 0  # 0: only at the end
   # Stop with a clear error on NaN/inf loss or gradients.
   halt_on_nonfinite: bool = True
-  # Train/eval step form (bevodom_jax/train.py): "shard_map" (per-device body, explicit pmean;
+  # Train/eval step form (bevodom_jax/train/step.py): "shard_map" (per-device body, explicit pmean;
   # only all-reduce collectives) or "jit" (GSPMD partitions the global-batch body).
   step_form: str = "shard_map"
 
@@ -347,8 +348,6 @@ def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
 
 
 def config_hash(cfg: Any) -> str:
-  import hashlib
-
   return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -20,7 +20,7 @@ Three implementations, `impl=`:
   [T, T + 2r] Gram block whose 2r + 1 diagonals nearest the main one are the dy channels (read off
   by a skew reshape). (T + 2r) / (2r + 1) more multiply-adds than needed, but one batched GEMM.
   `precision=HIGHEST` so that GPUs do not drop to TF32 (the other forms are exact float32 sums).
-`bevodom_jax.benchmark` times the three side by side (README "Benchmarks").
+`bevodom_jax.bench.benchmark` times the three side by side (README "Benchmarks").
 """
 
 from __future__ import annotations

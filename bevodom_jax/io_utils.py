@@ -1,12 +1,14 @@
-"""Atomic file writes: write under a temporary name in the target folder, then `os.replace`.
+"""Host file helpers: atomic writes and a file's sha256.
 
-A reader sees either the old file or the complete new one, never a partial write. Host-only,
-standard library only (no JAX, no TensorFlow).
+Atomic: write under a temporary name in the target folder, then `os.replace`; a reader sees
+either the old file or the complete new one, never a partial write. Host-only, standard library
+only (no JAX, no TensorFlow).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import tempfile
 from typing import Iterator
@@ -56,3 +58,12 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, encoding: str = 
   with atomic_path(path, tmp_path=tmp_path, fsync=fsync) as tmp:
     with open(tmp, "wb") as f:
       f.write(raw)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+  """Hex sha256 of a file's bytes, read in 4 MiB blocks."""
+  h = hashlib.sha256()
+  with open(path, "rb") as f:
+    for block in iter(lambda: f.read(1 << 22), b""):
+      h.update(block)
+  return h.hexdigest()

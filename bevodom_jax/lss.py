@@ -23,7 +23,7 @@ Splat implementations, selected by `LSSConfig.splat`, give the same result:
   (LSS's custom autograd). Float32 prefix sums over B D h w points: differences lose ~1e-6 of the
   prefix magnitude, so it agrees with the others to ~1e-5 relative, not 1e-7.
 Out-of-window points go to one extra segment that is sliced off (dropped for "scatter_add").
-`bevodom_jax.benchmark` times them side by side (README "Benchmarks").
+`bevodom_jax.bench.benchmark` times them side by side (README "Benchmarks").
 """
 
 from __future__ import annotations

@@ -255,6 +255,16 @@ def chain_relative(rel: Any) -> np.ndarray:
   return poses
 
 
+def as_trajectory(poses: Any, name: str) -> np.ndarray:
+  """`poses` as f64[N, 4, 4], finite; ValueError naming `name` otherwise (host-side callers)."""
+  poses = np.asarray(poses, dtype=np.float64)
+  if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+    raise ValueError(f"{name}: expected f64[N, 4, 4] poses, got shape {poses.shape}")
+  if not np.all(np.isfinite(poses)):
+    raise ValueError(f"{name}: poses contain NaN or inf")
+  return poses
+
+
 def relative_to_first(poses: Any) -> np.ndarray:
   """f64[N, 4, 4] `inv(P_0) @ P_i`: the trajectory re-expressed so that it starts at identity."""
   poses = _host_poses(poses, "relative_to_first")

@@ -9,23 +9,29 @@ times.txt}` and `<root>/poses/XX.txt`. Output: one split per sequence,
 `<seq>-00000-of-000NN.tfrecord` shards (frames contiguous and in order, each frame stored once) +
 `manifest.json` (written last). The build is resumable: rerun the same command after an
 interruption and finished shards are kept (checked against their recorded plan, size and source
-fingerprint). Layout of a record: `bevodom_jax.example_spec`.
+fingerprint). Layout of a record: `bevodom_jax.data.example_spec`.
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import dataclasses
 import hashlib
 import json
 import os
 import sys
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
-from bevodom_jax import example_spec as spec
-from bevodom_jax import poses as poses_lib
+from bevodom_jax import config as config_lib
+from bevodom_jax.data import example_spec as spec
+from bevodom_jax.data import input_pipeline
+from data_prep import fake_kitti
+from data_prep import kitti_layout
 from data_prep import tfrecord_writer
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -34,13 +40,6 @@ PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 
 class BuildError(ValueError):
   """Bad input or output folder for a dataset build (reported without a traceback by the CLI)."""
-
-
-def _layout():
-  # The KITTI-layout reader; imported lazily so `--help` stays instant.
-  from data_prep import kitti_layout
-
-  return kitti_layout
 
 
 def sequence_ids(names: list[str]) -> dict[str, int]:
@@ -54,8 +53,6 @@ def sequence_ids(names: list[str]) -> dict[str, int]:
 
 def read_png(path: str, image_size: tuple[int, int]) -> bytes:
   """The file's bytes after checking it is an 8-bit PNG of `image_size` (W, H) that decodes."""
-  import cv2
-
   try:
     with open(path, "rb") as f:
       data = f.read()
@@ -78,11 +75,10 @@ def read_png(path: str, image_size: tuple[int, int]) -> bytes:
 
 
 def load_sequences(kitti_root: str, names: Sequence[str] | None) -> list[Any]:
-  kl = _layout()
   if not os.path.isdir(kitti_root):
     raise BuildError(f"--kitti-root {kitti_root!r} is not a folder")
   explicit = names is not None
-  names = list(names) if explicit else list(kl.list_sequences(kitti_root))
+  names = list(names) if explicit else list(kitti_layout.list_sequences(kitti_root))
   if not names:
     raise BuildError(f"{kitti_root}: no sequences found (expected sequences/XX/image_2)")
   if len(set(names)) != len(names):
@@ -94,7 +90,7 @@ def load_sequences(kitti_root: str, names: Sequence[str] | None) -> list[Any]:
     except ValueError as e:
       raise BuildError(str(e)) from None
     # Images are decoded and checked while the shards are written (`read_png`), not twice.
-    seq = kl.load_sequence(kitti_root, name, require_poses=explicit, check_images=False)
+    seq = kitti_layout.load_sequence(kitti_root, name, require_poses=explicit, check_images=False)
     if seq.cam0_poses is None:  # KITTI 11-21: no ground truth, useless for training/evaluation
       print(f"note: sequence {name} has no poses file; skipped", file=sys.stderr)
       continue
@@ -147,8 +143,6 @@ def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None
   `sequences=None`: every sequence under `kitti_root` that has a poses file. A complete dataset of
   the same inputs in `out_dir` is left as is; a different one is an error unless `overwrite`.
   """
-  from tqdm import tqdm
-
   kitti_root = os.path.abspath(kitti_root)
   seqs = load_sequences(kitti_root, sequences)
   ids = sequence_ids([s.name for s in seqs])
@@ -224,78 +218,6 @@ def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None
 
 
 # ---------------------------------------------------------------------------------------------
-# A small fake KITTI-layout folder (tests and the benchmark; no real scene, known poses).
-
-def fake_ego_trajectory(num_frames: int, seed: int = 0) -> np.ndarray:
-  """f64[N, 4, 4] ego poses: straight stretches (~1 m/frame), slow tight turns (0.3 m and
-  6 deg per frame), a stop, plus small z / roll / pitch wobble (so 6-DoF != 3-DoF)."""
-  rng = np.random.default_rng(seed)
-  x = y = yaw = 0.0
-  out = np.zeros((num_frames, 4, 4))
-  phase = ["straight", "turn_left", "stop", "straight", "turn_right"]
-  for i in range(num_frames):
-    kind = phase[(i // 12) % len(phase)]
-    step, dyaw = {"straight": (1.0, 0.0), "turn_left": (0.3, np.radians(6.0)),
-                  "turn_right": (0.3, -np.radians(6.0)), "stop": (0.0, 0.0)}[kind]
-    if i:
-      step *= 1.0 + 0.1 * rng.standard_normal()
-      yaw += dyaw
-      x += step * np.cos(yaw)
-      y += step * np.sin(yaw)
-    roll, pitch, z = 0.01 * rng.standard_normal(3)
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(
-        yaw), np.sin(yaw)
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    out[i] = np.eye(4)
-    out[i, :3, :3] = rz @ ry @ rx
-    out[i, :3, 3] = (x, y, z)
-  return out
-
-
-def write_fake_layout(root: str, sequences: dict[str, int], image_size: tuple[int, int] = (160, 48),
-                      seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
-  """Writes `<root>/sequences/<name>/{image_2/*.png, calib.txt, times.txt}`, `<root>/poses/`.
-
-  `sequences`: name -> number of frames; `image_size` (W, H). Images are a textured pattern
-  shifted per frame (random content, not a rendering); poses `fake_ego_trajectory`.
-  Returns the ground truth per sequence: `ego_poses f64[N, 4, 4]`, `K f64[3, 3]`, `t2 f64[3]`.
-  """
-  truth = {}
-  import cv2
-
-  w, h = image_size
-  os.makedirs(os.path.join(root, "poses"), exist_ok=True)
-  for k, (name, n) in enumerate(sorted(sequences.items())):
-    rng = np.random.default_rng(seed + 1000 * k)
-    sdir = os.path.join(root, "sequences", name)
-    os.makedirs(os.path.join(sdir, "image_2"), exist_ok=True)
-    f = 0.9 * w + 7 * k
-    K = np.array([[f, 0, w / 2 - 0.3 + k], [0, f, h / 2 + 0.7], [0, 0, 1]])
-    t2 = np.array([0.06, -0.0003, 0.0027])
-    P2 = np.concatenate([K, (K @ t2)[:, None]], 1)
-    P0 = np.concatenate([K, np.zeros((3, 1))], 1)
-    with open(os.path.join(sdir, "calib.txt"), "w") as fh:
-      for key, P in (("P0", P0), ("P1", P0), ("P2", P2), ("P3", P2)):
-        fh.write(f"{key}: " + " ".join(f"{v:.12e}" for v in P.ravel()) + "\n")
-      fh.write("Tr: " + " ".join(f"{v:.12e}" for v in np.eye(4)[:3].ravel()) + "\n")
-    with open(os.path.join(sdir, "times.txt"), "w") as fh:
-      fh.writelines(f"{0.1037 * i:.6e}\n" for i in range(n))
-    ego = fake_ego_trajectory(n, seed + k)
-    truth[name] = {"ego_poses": ego, "K": K, "t2": t2}
-    cam0 = poses_lib.ego_to_cam0(ego, t2)  # inv(C) @ ego @ C @ [I | t2]
-    np.savetxt(os.path.join(root, "poses", f"{name}.txt"), cam0[:, :3].reshape(n, 12), "%.12e")
-    # Smooth texture plus fine noise (PNG sizes not far from real footage), moving per frame.
-    big = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 4 * n, 3)), (0, 0), 3.0)
-    big = np.clip(big * 3 - 255 + rng.normal(0, 12, big.shape), 0, 255).astype(np.uint8)
-    for i in range(n):
-      img = big[:, 4 * i:4 * i + w]
-      cv2.imwrite(os.path.join(sdir, "image_2", f"{i:06d}.png"), img)
-  return truth
-
-
-# ---------------------------------------------------------------------------------------------
 # CLI.
 
 
@@ -328,18 +250,13 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _benchmark(args: argparse.Namespace) -> None:
-  import dataclasses
-
-  from bevodom_jax import config as config_lib
-  from bevodom_jax import input_pipeline
-
   manifest = os.path.join(args.out, spec.MANIFEST_NAME)
   if not os.path.exists(manifest):
     root = args.kitti_root
     if root is None:
       root = os.path.join(args.out, "fake_kitti")
       print(f"writing a fake KITTI-size layout (1241x376) to {root}", file=sys.stderr)
-      write_fake_layout(root, {"00": 160, "01": 160}, image_size=(1241, 376))
+      fake_kitti.write_fake_layout(root, {"00": 160, "01": 160}, image_size=(1241, 376))
     build_dataset(root, args.out, args.sequences.split(",") if args.sequences else None,
                   frames_per_shard=args.frames_per_shard, workers=args.workers,
                   progress=not args.no_progress)
@@ -356,10 +273,6 @@ def _benchmark(args: argparse.Namespace) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
   args = _parse_args(argv)
   try:
-    from data_prep.kitti_layout import KittiFormatError
-  except ImportError:  # the reader module is missing: nothing can be built
-    KittiFormatError = BuildError
-  try:
     if args.benchmark:
       _benchmark(args)
       return 0
@@ -369,7 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     manifest = build_dataset(args.kitti_root, args.out, seqs,
                              frames_per_shard=args.frames_per_shard, workers=args.workers,
                              overwrite=args.overwrite, progress=not args.no_progress)
-  except (BuildError, KittiFormatError, spec.DatasetError) as e:
+  except (BuildError, kitti_layout.KittiFormatError, spec.DatasetError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   except KeyboardInterrupt:

@@ -7,9 +7,9 @@
 `python -m data_prep.tfds_builder` does the same `download_and_prepare` without it.)
 The manual dir is a KITTI odometry root, read by `data_prep.kitti_layout`; every sequence with a
 poses file becomes a split named by it ("00", "01", ...). The features carry the same content as
-the project's own TFRecord records (`bevodom_jax.example_spec`): the source PNG bytes unchanged,
-K at native resolution from the sequence's P2, cam_to_ego, the 6-DoF and planar ego poses, ids and
-timestamps. The training pipeline reads the project's own format (`python -m data_prep.kitti`),
+the project's own TFRecord records (`bevodom_jax.data.example_spec`): the source PNG bytes
+unchanged, K at native resolution from the sequence's P2, cam_to_ego, the 6-DoF and planar ego
+poses, ids and timestamps. The training pipeline reads the project's own format (`python -m data_prep.kitti`),
 which adds the manifest; this builder is for TFDS users (`tfds.load`).
 """
 
@@ -31,6 +31,7 @@ except ImportError:
 import tensorflow_datasets as tfds  # noqa: E402
 
 from data_prep import kitti
+from data_prep import kitti_layout
 
 _INSTRUCTIONS = """\
 Download the KITTI odometry benchmark (https://www.cvlibs.net/datasets/kitti/eval_odometry.php):
@@ -103,11 +104,9 @@ def main(argv=None) -> int:
   p.add_argument("--manual_dir", required=True, help="KITTI odometry root")
   p.add_argument("--data_dir", required=True, help="TFDS data dir to write")
   args = p.parse_args(argv)
-  from data_prep.kitti_layout import KittiFormatError
-
   try:
     builder = build(args.manual_dir, args.data_dir)
-  except (KittiFormatError, kitti.BuildError) as e:
+  except (kitti_layout.KittiFormatError, kitti.BuildError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print({name: split.num_examples for name, split in builder.info.splits.items()})

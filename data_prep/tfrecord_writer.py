@@ -4,19 +4,19 @@ A shard is written to `<file>.tmp` and renamed into place, then `<file>.done.jso
 plan, frame count, size, sha256 and a fingerprint of its sources; a rerun skips a shard only when
 that record matches the new plan and the file size. The manifest is written last (temp + rename),
 so a folder without it is an unfinished build and the reader refuses it. Feature layout and
-naming: `bevodom_jax.example_spec`. TensorFlow is imported lazily (serialization only).
+naming: `bevodom_jax.data.example_spec`. TensorFlow is imported lazily (serialization only).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 from typing import Any, Iterable
 
-from bevodom_jax import example_spec as spec
 from bevodom_jax import io_utils
+from bevodom_jax.data import example_spec as spec
+from bevodom_jax.data.input_pipeline import import_tf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,8 +52,6 @@ def plan_shards(sequences: list[tuple[str, int]], frames_per_shard: int) -> list
 
 def serialize_frame(values: dict[str, Any]) -> bytes:
   """`tf.train.Example` bytes of one frame; `values` keyed by `spec.FEATURES` names."""
-  from bevodom_jax.input_pipeline import import_tf
-
   tf = import_tf()
   checked = spec.frame_values(values)
   feature = {}
@@ -76,14 +74,6 @@ def write_json_atomic(path: str, obj: Any) -> None:
   """`obj` as JSON via `<path>.tmp` (which `remove_stale` recognises), fsync, rename."""
   io_utils.write_atomic(path, json.dumps(obj, indent=1), tmp_path=path + spec.TMP_SUFFIX,
                         fsync=True)
-
-
-def _sha256_file(path: str) -> str:
-  h = hashlib.sha256()
-  with open(path, "rb") as f:
-    for block in iter(lambda: f.read(1 << 22), b""):
-      h.update(block)
-  return h.hexdigest()
 
 
 def _record(plan: ShardPlan, num_bytes: int, sha256: str, fingerprint: str) -> dict[str, Any]:
@@ -111,8 +101,6 @@ def finished_shard(out_dir: str, plan: ShardPlan, fingerprint: str) -> dict[str,
 def write_shard(out_dir: str, plan: ShardPlan, fingerprint: str,
                 examples: Iterable[bytes]) -> dict[str, Any]:
   """Writes `examples` (exactly `plan.num_frames` serialized frames) as one shard; returns its record."""
-  from bevodom_jax.input_pipeline import import_tf
-
   tf = import_tf()
   path = os.path.join(out_dir, plan.file)
   for stale in (path + spec.DONE_SUFFIX, path):  # never leave an old record next to a new file
@@ -126,7 +114,7 @@ def write_shard(out_dir: str, plan: ShardPlan, fingerprint: str,
         count += 1
     if count != plan.num_frames:
       raise ValueError(f"{plan.file}: got {count} frames, planned {plan.num_frames}")
-    sha = _sha256_file(tmp)
+    sha = io_utils.sha256_file(tmp)
   rec = _record(plan, os.path.getsize(path), sha, fingerprint)
   write_json_atomic(path + spec.DONE_SUFFIX, rec)
   return rec

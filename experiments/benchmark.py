@@ -5,7 +5,7 @@
 
 Everything is AOT-compiled (`jit(...).lower(...).compile()`, timed on its own), warmed up and
 timed with `block_until_ready`: median and p90, `cost_analysis()` FLOPs and bytes,
-`memory_analysis()` peak. See `bevodom_jax/benchmark.py` and README "Benchmarks".
+`memory_analysis()` peak. See `bevodom_jax/bench/benchmark.py` and README "Benchmarks".
 
 Sections (`--only`, default all): limits (fp32 GEMM FLOP/s, copy bandwidth), kernels (lift-splat
 splats and correlation forms, parity-checked before timing, at the `--kernel-config` shapes),
@@ -32,6 +32,10 @@ import os
 import subprocess
 import sys
 import tempfile
+
+# Neither imports JAX (it must start after `--devices` is set); bevodom_jax sets its XLA flags.
+from bevodom_jax import io_utils
+from experiments.configs import kitti as presets
 
 _SECTIONS = ("limits", "kernels", "stages", "inference", "train", "scaling", "memory",
              "allocators")
@@ -78,15 +82,6 @@ def _set_device_count(devices: int) -> None:
   os.environ["XLA_FLAGS"] = " ".join(flags)
 
 
-def _write_atomic(path: str, text: str) -> None:
-  directory = os.path.dirname(os.path.abspath(path))
-  os.makedirs(directory, exist_ok=True)
-  with tempfile.NamedTemporaryFile("w", dir=directory, delete=False, suffix=".tmp") as f:
-    f.write(text)
-    tmp = f.name
-  os.replace(tmp, path)
-
-
 def _allocator_runner(config: str, batch: int, budget_s: float, preload: str) -> dict:
   """The train step alone in a fresh interpreter with LD_PRELOAD=preload; returns its row."""
   cache = os.path.join(tempfile.gettempdir(), "bevodom_benchmark_jax_cache")
@@ -111,10 +106,9 @@ def _allocator_runner(config: str, batch: int, budget_s: float, preload: str) ->
 def main(argv=None) -> int:
   args = parse_args(argv)
   _set_device_count(args.devices)
-  import bevodom_jax  # noqa: F401  (before jax: XLA CPU workaround flags, DESIGN.md)
-  import jax
+  import jax  # only now: the device count above must be set before JAX starts
 
-  from bevodom_jax import benchmark
+  from bevodom_jax.bench import benchmark
 
   config = args.config or ("cpu" if jax.default_backend() == "cpu" else "paper")
   opts = benchmark.Options(
@@ -122,14 +116,15 @@ def main(argv=None) -> int:
       sections=tuple(args.only or benchmark.SECTIONS), budget_s=args.budget,
       kernel_config=args.kernel_config, kernel_images=args.kernel_images,
       memory_config=args.memory_config, memory_batch=args.memory_batch)
-  results = benchmark.run_benchmark(opts, log=lambda s: print(s, flush=True),
+  results = benchmark.run_benchmark(opts, get_config=presets.get_config,
+                                    log=lambda s: print(s, flush=True),
                                     allocator_runner=_allocator_runner)
   markdown = benchmark.markdown_section(results)
   print("\n" + markdown)
   if args.json:
-    _write_atomic(args.json, json.dumps(results, indent=1, default=str) + "\n")
+    io_utils.write_atomic(args.json, json.dumps(results, indent=1, default=str) + "\n")
   if args.markdown:
-    _write_atomic(args.markdown, markdown)
+    io_utils.write_atomic(args.markdown, markdown)
   return 0
 
 

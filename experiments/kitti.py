@@ -29,10 +29,11 @@ import jax  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
 
 from bevodom_jax import config as config_lib  # noqa: E402
-from bevodom_jax import distributed  # noqa: E402
-from bevodom_jax import evaluation  # noqa: E402
-from bevodom_jax import inference  # noqa: E402
-from bevodom_jax import train as train_lib  # noqa: E402
+from bevodom_jax.eval import evaluation  # noqa: E402
+from bevodom_jax.eval import inference  # noqa: E402
+from bevodom_jax.train import distributed  # noqa: E402
+from bevodom_jax.train import loop as train_loop  # noqa: E402
+from bevodom_jax.train import step as train_lib  # noqa: E402
 from data_prep import kitti as kitti_build  # noqa: E402
 from data_prep import kitti_layout  # noqa: E402
 from data_prep import synthetic  # noqa: E402
@@ -168,7 +169,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary: dict[str, Any] = {"checkpoint": os.path.abspath(args.checkpoint)}
   else:
     eval_fn = inference.make_periodic_eval(cfg) if jax.process_count() == 1 else None
-    summary = train_lib.train_and_evaluate(cfg, workdir, eval_fn=eval_fn)
+    summary = train_loop.train_and_evaluate(cfg, workdir, eval_fn=eval_fn)
     state = _load_state(cfg, os.path.join(workdir, "checkpoints"))
 
   metrics = {}

@@ -32,13 +32,13 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bevodom_jax import config as config_lib  # noqa: E402
-from bevodom_jax import evaluation  # noqa: E402
-from bevodom_jax import inference  # noqa: E402
-from bevodom_jax import input_pipeline  # noqa: E402
 from bevodom_jax import io_utils  # noqa: E402
-from bevodom_jax import plots  # noqa: E402
-from bevodom_jax import sharding as sharding_lib  # noqa: E402
-from bevodom_jax import train as train_lib  # noqa: E402
+from bevodom_jax.data import input_pipeline  # noqa: E402
+from bevodom_jax.eval import evaluation  # noqa: E402
+from bevodom_jax.eval import inference  # noqa: E402
+from bevodom_jax.eval import plots  # noqa: E402
+from bevodom_jax.train import sharding as sharding_lib  # noqa: E402
+from bevodom_jax.train import step as train_lib  # noqa: E402
 from experiments import kitti as kitti_main  # noqa: E402
 from experiments.configs import kitti as presets  # noqa: E402
 

@@ -117,10 +117,10 @@ def host_tree(tree):
 
 def restore_final(workdir: str, cfg, mesh):
   """The newest checkpoint's state of a finished run, as NumPy."""
-  from bevodom_jax import checkpoint, train
+  from bevodom_jax.train import checkpoint, step as train_lib
 
   ckpt = checkpoint.Checkpointer(os.path.join(workdir, "checkpoints"), save_every=1, keep=10)
-  restored = ckpt.restore_latest(train.abstract_train_state(cfg, mesh))
+  restored = ckpt.restore_latest(train_lib.abstract_train_state(cfg, mesh))
   ckpt.close()
   return restored.step, host_tree(restored.state)
 

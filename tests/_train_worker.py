@@ -36,18 +36,18 @@ def main() -> None:
                   f"mesh.num_processes={args.num_processes}", f"mesh.process_id={args.process_id}"]
   cfg = lib.test_config(*overrides)
 
-  from bevodom_jax import distributed
+  from bevodom_jax.train import distributed
 
   distributed.initialize(cfg.mesh, timeout_s=120)  # before any JAX computation
   import jax
 
-  from bevodom_jax import train
+  from bevodom_jax.train import loop as train_loop
 
   factory = lib.batch_factory(cfg, process_index=jax.process_index(),
                               process_count=jax.process_count(), block_at=args.block_at,
                               block_marker=args.marker)
-  summary = train.train_and_evaluate(cfg, args.workdir, train_iter_factory=factory,
-                                     progress=False)
+  summary = train_loop.train_and_evaluate(cfg, args.workdir, train_iter_factory=factory,
+                                          progress=False)
   print("SUMMARY " + json.dumps(summary), flush=True)
   distributed.shutdown()
 

@@ -1,4 +1,4 @@
-"""The benchmark harness (bevodom_jax/benchmark.py, experiments/benchmark.py) on tiny configs.
+"""The benchmark harness (bevodom_jax/bench/benchmark.py, experiments/benchmark.py) on tiny configs.
 
 Checks that every part runs, that the numbers it derives are consistent (FLOPs of a known matmul,
 bytes of a known copy, roofline arithmetic) and that every kernel variant passes parity. Nothing
@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevodom_jax import benchmark, correlation, lss
+from bevodom_jax import correlation, lss
+from bevodom_jax.bench import benchmark
+from experiments.configs import kitti as presets
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -129,7 +131,8 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
     return {"median_s": 1.0 + len(runner_calls)}  # 2, 3, 4, 5 s
 
   logs = []
-  results = benchmark.run_benchmark(opts, log=logs.append, allocator_runner=fake_runner)
+  results = benchmark.run_benchmark(opts, get_config=presets.get_config, log=logs.append,
+                                    allocator_runner=fake_runner)
   json.dumps(results)  # JSON-ready
   # Every variant passed parity and was timed.
   for kind, names in (("lift_splat", lss.SPLATS), ("correlation", correlation.IMPLS)):
@@ -174,7 +177,8 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
 
 def test_unknown_section_is_an_error():
   with pytest.raises(ValueError, match="unknown"):
-    benchmark.run_benchmark(benchmark.Options(sections=("limits", "warp-drive")))
+    benchmark.run_benchmark(benchmark.Options(sections=("limits", "warp-drive")),
+                            get_config=presets.get_config)
 
 
 def test_cli_limits_with_simulated_devices(tmp_path):

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import _train_testlib as lib
-from bevodom_jax import checkpoint, config as config_lib, sharding, train
+from bevodom_jax import config as config_lib
+from bevodom_jax.train import checkpoint, sharding, step as train_lib
 
 CFG = lib.test_config()
 CONFIG_DICT = config_lib.to_dict(CFG)
@@ -20,7 +21,8 @@ fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_f
 @pytest.fixture(scope="module")
 def host_state():
   mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=8))
-  state = lib.host_tree(train.create_train_state(CFG, mesh, train.init_rngs(CFG.train.seed)[0]))
+  state = lib.host_tree(train_lib.create_train_state(CFG, mesh,
+                                                    train_lib.init_rngs(CFG.train.seed)[0]))
   # Make every leaf distinctive (not just the init): step 7, params shifted by a ramp.
   ramp = iter(range(1, 10_000))
   params = jax.tree.map(lambda x: (x + 1e-3 * next(ramp)).astype(x.dtype), state.params)
@@ -41,7 +43,7 @@ def _save(directory, step, host_state, mesh, keep=3):
 def _restore(directory, cfg, mesh):
   ckpt = checkpoint.Checkpointer(directory, save_every=1, keep=3)
   try:
-    return ckpt.restore_latest(train.abstract_train_state(cfg, mesh), config_lib.to_dict(cfg))
+    return ckpt.restore_latest(train_lib.abstract_train_state(cfg, mesh), config_lib.to_dict(cfg))
   finally:
     ckpt.close()
 
@@ -109,7 +111,7 @@ def test_restore_step_exact_and_damaged(tmp_path, host_state):
   _save(directory, 2, host_state, mesh)
   os.remove(os.path.join(directory, "2", "meta", "metadata"))
   ckpt = checkpoint.Checkpointer(directory, save_every=1, keep=3)
-  abstract = train.abstract_train_state(CFG, mesh)
+  abstract = train_lib.abstract_train_state(CFG, mesh)
   assert ckpt.restore_step(1, abstract, CONFIG_DICT).step == 1
   with pytest.raises(checkpoint.CheckpointDamagedError, match="/2 is damaged"):
     ckpt.restore_step(2, abstract, CONFIG_DICT)

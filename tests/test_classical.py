@@ -2,12 +2,11 @@
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
-cv2 = pytest.importorskip("cv2")
-
-from bevodom_jax import classical  # noqa: E402
+from bevodom_jax.eval import classical
 
 K = np.array([[300.0, 0.0, 239.5], [0.0, 300.0, 179.5], [0.0, 0.0, 1.0]])
 HW = (360, 480)

@@ -43,7 +43,7 @@ def test_import_does_not_pull_tensorflow():
   import sys
   code = ("import sys, bevodom_jax, bevodom_jax.config; "
           "import importlib, pkgutil\n"
-          "for m in pkgutil.iter_modules(bevodom_jax.__path__):\n"
-          "  if m.name != 'input_pipeline': importlib.import_module('bevodom_jax.' + m.name)\n"
+          "for m in pkgutil.walk_packages(bevodom_jax.__path__, 'bevodom_jax.'):\n"
+          "  if m.name != 'bevodom_jax.data.input_pipeline': importlib.import_module(m.name)\n"
           "assert 'tensorflow' not in sys.modules, 'tensorflow imported'")
   subprocess.run([sys.executable, "-c", code], check=True)

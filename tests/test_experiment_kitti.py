@@ -8,8 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from bevodom_jax import trajectory_io
+from bevodom_jax.eval import trajectory_io
 from bevodom_jax.reference import metrics as ref
+from data_prep import fake_kitti
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -129,9 +130,8 @@ def test_bad_kitti_root_and_overrides(tmp_path):
 
 
 def test_test_sequence_without_poses(tmp_path):
-  from data_prep import kitti as kitti_build
   root = tmp_path / "kitti"
-  kitti_build.write_fake_layout(str(root), {"00": 12, "09": 12})
+  fake_kitti.write_fake_layout(str(root), {"00": 12, "09": 12})
   os.remove(root / "poses" / "09.txt")
   out = _run(["--config", "smoke", "--kitti-root", str(root), "--workdir", str(tmp_path / "w"),
               "--set", "data.train_sequences=00"], tmp_path)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from bevodom_jax import config as config_lib
-from bevodom_jax import losses
 from bevodom_jax import lss
 from bevodom_jax.models import bevodom
 from bevodom_jax.models import flow_fit
 from bevodom_jax.reference import losses as ref_losses
+from bevodom_jax.train import losses
 from experiments.configs import kitti as presets
 
 LSS = dataclasses.replace(config_lib.LSSConfig(), crop_x0=64, crop_y0=32, crop_shape=(12, 20))

@@ -10,8 +10,8 @@ import pytest
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation
-from bevodom_jax import losses
 from bevodom_jax.reference import losses as ref_losses
+from bevodom_jax.train import losses
 
 LSS = dataclasses.replace(config_lib.LSSConfig(), crop_x0=64, crop_y0=32, crop_shape=(12, 20))
 

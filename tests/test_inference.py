@@ -1,10 +1,11 @@
-"""`bevodom_jax.inference.load_state`: what the user can get wrong raises `CheckpointLoadError`."""
+"""`bevodom_jax.eval.inference.load_state`: what the user can get wrong raises
+`CheckpointLoadError`."""
 
 import os
 
 import pytest
 
-from bevodom_jax import inference
+from bevodom_jax.eval import inference
 from experiments.configs import kitti as presets
 
 

@@ -1,4 +1,4 @@
-"""tf.data pipeline over the TFRecord dataset (bevodom_jax.input_pipeline)."""
+"""tf.data pipeline over the TFRecord dataset (bevodom_jax.data.input_pipeline)."""
 
 import dataclasses
 import os
@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from bevodom_jax import config as config_lib
-from bevodom_jax import example_spec as spec
-from bevodom_jax import input_pipeline as ip
-from data_prep import kitti
+from bevodom_jax.data import example_spec as spec
+from bevodom_jax.data import input_pipeline as ip
+from bevodom_jax.reference import pairs
+from bevodom_jax.train import sharding as sharding_lib
+from data_prep import fake_kitti, kitti
 
 SEQS = {"00": 60, "01": 36, "09": 25}
 SIZE = (160, 48)  # W, H
@@ -24,7 +26,7 @@ DATA = dataclasses.replace(config_lib.DataConfig(), image_hw=HW, train_sequences
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
   root = str(tmp_path_factory.mktemp("kitti"))
-  truth = kitti.write_fake_layout(root, SEQS, image_size=SIZE)
+  truth = fake_kitti.write_fake_layout(root, SEQS, image_size=SIZE)
   out = str(tmp_path_factory.mktemp("tfrecords"))
   kitti.build_dataset(root, out, frames_per_shard=16, progress=False)  # 00: 4x15, 01: 3x12
   return root, out, truth
@@ -124,7 +126,6 @@ def test_native_size_images_are_bit_exact(dataset):
 
 @pytest.mark.parametrize("direction", ["both", "forward"])
 def test_pair_candidates_match_data_prep_pairs(dataset, direction):
-  pairs = pytest.importorskip("data_prep.pairs")
   _, out, _ = dataset
   info = spec.read_manifest(out)
   data = dataclasses.replace(DATA, pair_min_dist_m=0.5, pair_direction=direction)
@@ -154,7 +155,6 @@ def test_pair_candidates_band_edges():
   # From 0: 30.01 deg at 1.5 m in, 60.5 deg out, 59.99 deg at 0.25 m in (below min_dist: still
   # a rotation candidate, as in the authors' lists).
   assert [np.flatnonzero(r).tolist() for r in rot] == [[2, 4], [2, 4], [0, 1, 3], [2], [0, 1]]
-  pairs = pytest.importorskip("data_prep.pairs")
   ref_near, ref_rot = pairs.train_pair_candidates(p, min_dist=0.5, max_dist=1.5, rot_min_deg=30.0,
                                                   rot_max_deg=60.0)
   assert [np.flatnonzero(r).tolist() for r in near] == [r.tolist() for r in ref_near]
@@ -312,6 +312,6 @@ def test_global_batch_on_the_device_mesh(dataset):
   b = next(ip.train_dataset(out, DATA, global_batch=8, seed=0))
   mesh = jax.make_mesh((jax.device_count(),), ("data",))
   sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-  g = ip.make_global_batch(b, sharding)
+  g = sharding_lib.host_to_global(b, mesh)
   assert g["images"].shape == (8, 2, *HW, 3) and g["images"].sharding == sharding
   np.testing.assert_array_equal(np.asarray(g["frame_ids"]), b["frame_ids"])

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from bevodom_jax import config as config_lib
-from bevodom_jax import losses
 from bevodom_jax.models import pose_decoder
 from bevodom_jax.reference import decoder as ref_decoder
 from bevodom_jax.reference import losses as ref_losses
+from bevodom_jax.train import losses
 
 
 def _random_pose(rng, batch):

@@ -1,12 +1,12 @@
-"""Host metrics: vectorised `bevodom_jax.metrics` vs the loop twin, hand-worked cases, evo."""
+"""Host metrics: vectorised `bevodom_jax.eval.metrics` vs the loop twin, hand-worked cases, evo."""
 
 import math
 
 import numpy as np
 import pytest
 
-from bevodom_jax import metrics
-from bevodom_jax import plots
+from bevodom_jax.eval import metrics
+from bevodom_jax.eval import plots
 from bevodom_jax.reference import metrics as ref
 
 
@@ -367,7 +367,7 @@ def test_plots_write_png(tmp_path, walk):
 
 
 def test_pair_errors_by_hand():
-  from bevodom_jax import evaluation
+  from bevodom_jax.eval import evaluation
   gt = np.array([[1.0, 0.0, 0.0], [2.0, 0.0, 0.1], [0.05, 0.0, 0.0]])
   pred = np.array([[2.0, 0.0, 0.0], [1.0, 0.0, 0.1 + np.radians(2.0)], [0.5, 0.0, 0.0]])
   got = evaluation.pair_errors(pred, gt)

@@ -12,9 +12,9 @@ import optax
 import pytest
 
 from bevodom_jax import correlation
-from bevodom_jax import losses
 from bevodom_jax import models
 from bevodom_jax.reference import deform_conv as ref_deform_conv
+from bevodom_jax.train import losses
 from experiments.configs import kitti as kitti_configs
 
 # KITTI-like camera (docs/reference.md §1.2) scaled to the network input; cam_to_ego as in

@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 
 import _train_testlib as lib
-from bevodom_jax import distributed, sharding, train
 from bevodom_jax import config as config_lib
+from bevodom_jax.train import distributed, loop as train_loop, sharding
 
 fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_fixture)
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_train_worker.py")
@@ -76,8 +76,9 @@ def test_two_processes_equal_one_process(tmp_path):
 
   # The same run in this process (1 process, 8 devices), and its row-permuted twin.
   cfg = lib.test_config(*OVERRIDES)
-  single = train.train_and_evaluate(cfg, str(tmp_path / "single"),
-                                    train_iter_factory=lib.batch_factory(cfg), progress=False)
+  single = train_loop.train_and_evaluate(cfg, str(tmp_path / "single"),
+                                         train_iter_factory=lib.batch_factory(cfg),
+                                         progress=False)
   assert single["process_count"] == 1 and single["num_devices"] == 8
   perm = np.array([3, 1, 7, 5, 0, 2, 6, 4])
 
@@ -85,8 +86,8 @@ def test_two_processes_equal_one_process(tmp_path):
     for batch in lib.batch_factory(cfg)(start_step):
       yield {k: v[perm] for k, v in batch.items()}
 
-  twin = train.train_and_evaluate(cfg, str(tmp_path / "permuted"),
-                                  train_iter_factory=permuted_factory, progress=False)
+  twin = train_loop.train_and_evaluate(cfg, str(tmp_path / "permuted"),
+                                       train_iter_factory=permuted_factory, progress=False)
   multi = summaries[0]["final_metrics"]
   for name, value in single["final_metrics"].items():
     if name == "finite":

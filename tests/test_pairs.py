@@ -1,11 +1,11 @@
-"""Training-pair candidates and sampling, evaluation pairs (data_prep.pairs)."""
+"""Training-pair candidates and sampling, evaluation pairs (bevodom_jax.reference.pairs)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from data_prep import pairs
+from bevodom_jax.reference import pairs
 
 
 def _drive(n, seed=0):

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevodom_jax import geometry, metrics, poses
+from bevodom_jax import geometry, poses
+from bevodom_jax.eval import metrics
 from data_prep import kitti_layout
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -16,7 +16,7 @@ import time
 import pytest
 
 import _train_testlib as lib
-from bevodom_jax import sharding, train, writer
+from bevodom_jax.train import loop as train_loop, sharding, writer
 
 fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_fixture)
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_train_worker.py")
@@ -43,7 +43,8 @@ def test_sigkill_after_checkpoint_then_resume_is_bitwise(tmp_path):
   # The uninterrupted run, here; it also leaves the compiled step in the persistent cache that
   # the subprocess reads.
   full = str(tmp_path / "full")
-  train.train_and_evaluate(cfg, full, train_iter_factory=lib.batch_factory(cfg), progress=False)
+  train_loop.train_and_evaluate(cfg, full, train_iter_factory=lib.batch_factory(cfg),
+                                progress=False)
 
   # The run to be killed, in a real subprocess. It blocks when asked for data position 4, i.e.
   # after step 4 ran (one step past the checkpoint, so the resume has to redo it).
@@ -68,7 +69,7 @@ def test_sigkill_after_checkpoint_then_resume_is_bitwise(tmp_path):
   assert sorted(os.listdir(os.path.join(killed, "checkpoints")), key=str) == ["3"]
 
   calls = []
-  summary = train.train_and_evaluate(cfg, killed, train_iter_factory=lib.batch_factory(
+  summary = train_loop.train_and_evaluate(cfg, killed, train_iter_factory=lib.batch_factory(
       cfg, calls=calls), progress=False)
   assert calls == [3] and summary["restored_step"] == 3 and summary["final_step"] == 6
 

@@ -31,7 +31,7 @@ import pytest
 
 import _train_testlib as lib
 from bevodom_jax import config as config_lib
-from bevodom_jax import sharding, train
+from bevodom_jax.train import sharding, step as train_lib
 
 CFG = lib.test_config()
 fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_fixture)
@@ -40,7 +40,7 @@ fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_f
 @pytest.fixture(scope="module")
 def start():
   mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=8))
-  state = train.create_train_state(CFG, mesh, train.init_rngs(CFG.train.seed)[0])
+  state = train_lib.create_train_state(CFG, mesh, train_lib.init_rngs(CFG.train.seed)[0])
   return lib.host_tree(state), lib.synthetic_batch(CFG, 0)
 
 
@@ -55,9 +55,9 @@ def one_step(start, num_devices: int, form: str):
     mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=num_devices))
     rep = sharding.replicated(mesh)
     state = jax.device_put(host_state, rep)
-    rng = jax.device_put(train.init_rngs(CFG.train.seed)[1], rep)
+    rng = jax.device_put(train_lib.init_rngs(CFG.train.seed)[1], rep)
     batch = sharding.host_to_global(host_batch, mesh, CFG.train.batch_size)
-    step = train.make_train_step(CFG, mesh, form)
+    step = train_lib.make_train_step(CFG, mesh, form)
     new_state, metrics = step(state, batch, rng)
     _RESULTS[key] = (lib.host_tree(new_state), lib.host_tree(metrics))
   return _RESULTS[key]
@@ -87,8 +87,8 @@ def reference(start):
   ref_state, ref_metrics = one_step(start, 1, "jit")
   mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=1))
   rep = sharding.replicated(mesh)
-  step = train.make_train_step(CFG, mesh, "jit")
-  rng = jax.device_put(train.init_rngs(CFG.train.seed)[1], rep)
+  step = train_lib.make_train_step(CFG, mesh, "jit")
+  rng = jax.device_put(train_lib.init_rngs(CFG.train.seed)[1], rep)
   noise = None
   for perm in _PERMUTATIONS:
     permuted = {k: v[np.array(perm)] for k, v in host_batch.items()}
@@ -185,8 +185,8 @@ def _compiled_text(start, form: str) -> str:
   abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
                           host_state)
   batch = sharding.host_to_global(host_batch, mesh, CFG.train.batch_size)
-  rng = jax.device_put(train.init_rngs(0)[1], rep)
-  return train.make_train_step(CFG, mesh, form).lower(abstract, batch, rng).compile().as_text()
+  rng = jax.device_put(train_lib.init_rngs(0)[1], rep)
+  return train_lib.make_train_step(CFG, mesh, form).lower(abstract, batch, rng).compile().as_text()
 
 
 def test_collectives_unit():

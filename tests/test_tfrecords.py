@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from bevodom_jax import example_spec as spec
-from data_prep import kitti, kitti_layout, tfrecord_writer
+from bevodom_jax import io_utils
+from bevodom_jax.data import example_spec as spec
+from data_prep import fake_kitti, kitti, kitti_layout, tfrecord_writer
 
 SEQS = {"00": 30, "03": 20}
 SIZE = (160, 48)  # W, H
@@ -23,7 +24,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module")
 def layout(tmp_path_factory):
   root = str(tmp_path_factory.mktemp("kitti"))
-  truth = kitti.write_fake_layout(root, SEQS, image_size=SIZE)
+  truth = fake_kitti.write_fake_layout(root, SEQS, image_size=SIZE)
   return root, truth
 
 
@@ -37,7 +38,7 @@ def built(layout, tmp_path_factory):
 
 def _records(path):
   """Every Example of a TFRecord file as {feature: bytes | list}."""
-  from bevodom_jax.input_pipeline import import_tf
+  from bevodom_jax.data.input_pipeline import import_tf
 
   tf = import_tf()
   out = []
@@ -65,8 +66,8 @@ def _run_cli(*args):
 
 
 def test_importing_the_package_does_not_import_tensorflow():
-  code = ("import sys, bevodom_jax, bevodom_jax.example_spec, bevodom_jax.input_pipeline, "
-          "data_prep.kitti, data_prep.tfrecord_writer; "
+  code = ("import sys, bevodom_jax, bevodom_jax.data.example_spec, "
+          "bevodom_jax.data.input_pipeline, data_prep.kitti, data_prep.tfrecord_writer; "
           "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
           "('tensorflow', 'tensorflow_datasets')); print(bad); assert not bad")
   res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
@@ -98,7 +99,7 @@ def test_shards_and_manifest(built):
   for rec in manifest["shards"]:
     path = os.path.join(out, rec["file"])
     assert os.path.getsize(path) == rec["num_bytes"]
-    assert tfrecord_writer._sha256_file(path) == rec["sha256"]
+    assert io_utils.sha256_file(path) == rec["sha256"]
   assert not [f for f in os.listdir(out) if f.endswith(spec.TMP_SUFFIX)]
 
 

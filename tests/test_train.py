@@ -14,8 +14,9 @@ import pytest
 
 import _train_testlib as lib
 from bevodom_jax import config as config_lib
-from bevodom_jax import export, sharding, train, writer
+from bevodom_jax.eval import export
 from bevodom_jax.reference import losses as ref_losses
+from bevodom_jax.train import loop as train_loop, sharding, step as train_lib, writer
 
 CFG = lib.test_config()
 fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_fixture)
@@ -29,7 +30,7 @@ fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_f
 def test_lr_schedule_matches_closed_form(warmup):
   tc = config_lib.TrainConfig(learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=100,
                               warmup_steps=warmup)
-  schedule = jax.jit(train.make_lr_schedule(tc))
+  schedule = jax.jit(train_lib.make_lr_schedule(tc))
   for step in [0, 1, 5, 9, 10, 50, 100, 250, 1000]:
     expected = 1e-3 * 0.5 ** (step / 100)
     if warmup:
@@ -62,7 +63,7 @@ def _numpy_adam_l2(params, grads_fn, steps, lr, wd, clip=0.0, b1=0.9, b2=0.999, 
 @pytest.mark.parametrize("clip", [0.0, 0.5])
 def test_optimizer_is_coupled_l2_adam(clip):
   tc = config_lib.TrainConfig(learning_rate=0.1, weight_decay=0.3, lr_decay=1.0, grad_clip_norm=clip)
-  tx = train.make_optimizer(tc)
+  tx = train_lib.make_optimizer(tc)
   params = {"a": np.array([1.0, -2.0, 0.5], np.float32), "b": np.array([[3.0]], np.float32)}
   target = {"a": np.array([0.2, 0.1, -0.4]), "b": np.array([[1.0]])}
 
@@ -100,15 +101,16 @@ def mesh8():
 
 @pytest.fixture(scope="module")
 def host_state(mesh8):
-  return lib.host_tree(train.create_train_state(CFG, mesh8, train.init_rngs(CFG.train.seed)[0]))
+  return lib.host_tree(train_lib.create_train_state(CFG, mesh8,
+                                                   train_lib.init_rngs(CFG.train.seed)[0]))
 
 
 def _step(cfg, mesh, host_state, batch):
   rep = sharding.replicated(mesh)
-  step = train.make_train_step(cfg, mesh)
+  step = train_lib.make_train_step(cfg, mesh)
   new_state, metrics = step(jax.device_put(host_state, rep),
                             sharding.host_to_global(batch, mesh, cfg.train.batch_size),
-                            jax.device_put(train.init_rngs(cfg.train.seed)[1], rep))
+                            jax.device_put(train_lib.init_rngs(cfg.train.seed)[1], rep))
   return lib.host_tree(new_state), lib.host_tree(metrics)
 
 
@@ -144,7 +146,7 @@ def test_eval_step_masked_global_means(mesh8, host_state):
   batch = lib.synthetic_batch(CFG, 5)
   batch["mask"] = np.array([True] * 5 + [False] * 3)
   state = jax.device_put(host_state, sharding.replicated(mesh8))
-  step = train.make_eval_step(CFG, mesh8)
+  step = train_lib.make_eval_step(CFG, mesh8)
   pose, metrics = lib.host_tree(step(state, sharding.host_to_global(batch, mesh8)))
   assert pose["xy"].shape == (8, 2) and pose["cossin"].shape == (8, 2)
   _, want = ref_losses.pose_loss(pose["xy"][:5], pose["cossin"][:5], batch["rel_3dof"][:5],
@@ -160,7 +162,7 @@ def test_eval_step_masked_global_means(mesh8, host_state):
   np.testing.assert_allclose(pose2["xy"][:5], pose["xy"][:5], rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(metrics2["loss"], metrics["loss"], rtol=1e-5)
   pose_jit, metrics_jit = lib.host_tree(
-      train.make_eval_step(CFG, mesh8, "jit")(state, sharding.host_to_global(batch, mesh8)))
+      train_lib.make_eval_step(CFG, mesh8, "jit")(state, sharding.host_to_global(batch, mesh8)))
   np.testing.assert_allclose(pose_jit["xy"], pose["xy"], rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(metrics_jit["loss"], metrics["loss"], rtol=1e-5)
 
@@ -179,7 +181,7 @@ def test_train_and_evaluate_logs_checkpoints_and_resumes(tmp_path):
     evals.append((step, int(jax.device_get(state.step))))
     return {"score": float(step), "note": "text is kept out of the scalars"}
 
-  summary = train.train_and_evaluate(cfg, workdir, train_iter_factory=lib.batch_factory(
+  summary = train_loop.train_and_evaluate(cfg, workdir, train_iter_factory=lib.batch_factory(
       cfg, calls=calls), eval_fn=eval_fn, progress=False)
   assert calls == [0]
   assert evals == [(2, 2), (4, 4)]
@@ -197,8 +199,8 @@ def test_train_and_evaluate_logs_checkpoints_and_resumes(tmp_path):
     assert all(np.isfinite(r[key]) for r in train_records), key
   assert "train/compile_s" in train_records[0] and "train/compile_s" not in train_records[1]
   assert [r["step"] for r in records if "eval/score" in r] == [2, 4]
-  np.testing.assert_allclose(train_records[1]["train/lr"], float(train.make_lr_schedule(cfg.train)(3)),
-                             rtol=1e-6)
+  np.testing.assert_allclose(train_records[1]["train/lr"],
+                             float(train_lib.make_lr_schedule(cfg.train)(3)), rtol=1e-6)
 
   assert sorted(os.listdir(os.path.join(workdir, "checkpoints")), key=int) == ["2", "4"]
   for item in ("state", "config", "meta"):
@@ -210,7 +212,7 @@ def test_train_and_evaluate_logs_checkpoints_and_resumes(tmp_path):
   # Longer run in the same workdir: resumes from step 4 at data position 4.
   calls.clear()
   cfg6 = lib.test_config("train.steps=6", "train.checkpoint_every=2", "train.log_every=2")
-  summary = train.train_and_evaluate(cfg6, workdir, train_iter_factory=lib.batch_factory(
+  summary = train_loop.train_and_evaluate(cfg6, workdir, train_iter_factory=lib.batch_factory(
       cfg6, calls=calls), progress=False)
   assert calls == [4]
   assert summary["restored_step"] == 4 and summary["final_step"] == 6
@@ -220,10 +222,11 @@ def test_train_and_evaluate_logs_checkpoints_and_resumes(tmp_path):
 def test_nonfinite_loss_stops_and_keeps_good_checkpoint(tmp_path):
   workdir = str(tmp_path / "nan")
   cfg = lib.test_config("train.steps=4", "train.checkpoint_every=2", "train.log_every=4")
-  with pytest.raises(train.NonFiniteError, match=r"step 3\b.*last good checkpoint: .*2"):
+  with pytest.raises(train_loop.NonFiniteError, match=r"step 3\b.*last good checkpoint: .*2"):
     # Data position 2 (the third update) carries a NaN pixel.
-    train.train_and_evaluate(cfg, workdir, train_iter_factory=lib.batch_factory(cfg, nan_at=2),
-                             progress=False)
+    train_loop.train_and_evaluate(cfg, workdir,
+                                  train_iter_factory=lib.batch_factory(cfg, nan_at=2),
+                                  progress=False)
   assert os.listdir(os.path.join(workdir, "checkpoints")) == ["2"]
   step, state = lib.restore_final(workdir, cfg, sharding.make_mesh(cfg.mesh))
   assert step == 2 and int(state.step) == 2
@@ -236,8 +239,9 @@ def test_nonfinite_loss_stops_and_keeps_good_checkpoint(tmp_path):
 _PLAIN_CPU_SCRIPT = r"""
 import json, sys
 import jax, numpy as np
-from bevodom_jax import export, models
 from bevodom_jax import config as config_lib
+from bevodom_jax import models
+from bevodom_jax.eval import export
 assert len(jax.devices()) == 1 and jax.devices()[0].platform == "cpu", jax.devices()
 manifest = export.load_manifest(sys.argv[1])
 cfg = config_lib.from_dict(config_lib.Config, manifest["config"])
@@ -263,7 +267,7 @@ def test_export_loads_on_plain_cpu(tmp_path, mesh8, host_state):
 
   batch = lib.synthetic_batch(CFG, 7)
   np.savez(tmp_path / "batch.npz", **{k: batch[k] for k in ("images", "K", "cam_to_ego")})
-  pose_want, _ = lib.host_tree(train.make_eval_step(CFG, mesh8)(
+  pose_want, _ = lib.host_tree(train_lib.make_eval_step(CFG, mesh8)(
       state, sharding.host_to_global(batch, mesh8)))
   env = lib.subprocess_env(JAX_PLATFORMS="cpu")
   env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(

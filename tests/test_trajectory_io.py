@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from bevodom_jax import trajectory_io as tio
+from bevodom_jax.eval import trajectory_io as tio
 
 # DESIGN.md cam_to_ego; a KITTI-like t2 (P2 of seq 04-12: 46.9 / 707 m left, small y/z).
 CAM_TO_EGO = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0],

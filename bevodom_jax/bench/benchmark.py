@@ -35,7 +35,11 @@ import numpy as np
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
-from bevodom_jax import geometry, lss, poses
+from bevodom_jax import geometry, lss, models, poses
+from bevodom_jax.reference import correlation as ref_corr
+from bevodom_jax.reference import lss as ref_lss
+from bevodom_jax.train import sharding as sharding_lib
+from bevodom_jax.train import step as train_lib
 
 TCMALLOC_PATH = "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4"
 K_KITTI = np.array([[718.856, 0.0, 607.19], [0.0, 718.856, 185.22], [0.0, 0.0, 1.0]])
@@ -349,8 +353,6 @@ def lift_splat_parity(lss_cfg, image_hw, stride, halo, *, channels=4, rows=(8, 1
   geometry (K's cy shifted by stride * rows[0]: the same rays) for 2 images.
   Returns {splat: {"ok", "max_abs_err", "closest_m"}}.
   """
-  from bevodom_jax.reference import lss as ref_lss
-
   h, w = geometry.feature_hw(image_hw, stride)
   first, last = min(rows[0], h // 2), min(rows[1], h)
   band_hw = ((last - first) * stride, image_hw[1])
@@ -433,8 +435,6 @@ def correlation_parity(max_shift: int, *, seed: int = 0) -> dict[str, dict[str, 
   """Every `correlation.IMPLS` form under jit against the twins, at the model's real shapes, with
   the model's `/ C` and a channels-first round trip (the jax 0.10.2 roll miscompile case):
   local 2 x 128 x 128 x 8 (the full grid) and halo 2 x (32 + 2r) x (64 + 2r) x 80 (the crop)."""
-  from bevodom_jax.reference import correlation as ref_corr
-
   rng = np.random.default_rng(seed)
   r = max_shift
   cases = {"local_2x128x128x8": ("local_correlation", ref_corr.local_correlation, (2, 128, 128, 8)),
@@ -509,8 +509,6 @@ MODEL_STAGES = {"encoder": "encode", "lift_splat": "to_bev", "correlation": "cor
 
 def stage_variables(variables, stage: str) -> dict:
   """The part of the model's variables that benchmark stage `stage` reads (its arguments)."""
-  from bevodom_jax import models
-
   return models.stage_variables(variables, MODEL_STAGES[stage])
 
 
@@ -528,8 +526,6 @@ def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *
     correlation(v, bev) -> corr f32[B, X, Y, K] (after the optional / C), form `corr_impl`
     decoder(v, corr) -> pose
   """
-  from bevodom_jax import models
-
   model = models.build_model(model_cfg)
   image_hw = tuple(image_hw)
 
@@ -652,8 +648,6 @@ def bench_inference(model, variables, data_cfg, pairs: int, *, budget_s: float,
 
 def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 0) -> dict:
   """A random training batch (the train keys), sharded on `mesh`'s data axis."""
-  from bevodom_jax import sharding as sharding_lib
-
   images, K, cam_to_ego = model_inputs(cfg.data, global_batch, seed=seed)
   rng = np.random.default_rng(seed + 2)
   rel = np.stack([rng.uniform(0.0, 2.0, global_batch), rng.uniform(-0.3, 0.3, global_batch),
@@ -665,9 +659,6 @@ def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 
 def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float,
                      form: str | None = None, taken_branch: bool = False) -> dict:
   """One optimiser update per call (state donated and fed back); pairs/s = batch / median."""
-  from bevodom_jax import sharding as sharding_lib
-  from bevodom_jax import train as train_lib
-
   sharding_lib.check_global_batch(global_batch, mesh)
   init_rng, dropout_rng = train_lib.init_rngs(cfg.train.seed)
   state = train_lib.create_train_state(cfg, mesh, init_rng)
@@ -705,9 +696,6 @@ def train_step_memory(cfg: config_lib.Config, global_batch: int) -> dict:
   No arrays are allocated (abstract state and batch), so the paper model at batch 16 can be
   compiled on a CPU host. XLA CPU and GPU schedule buffers differently: this is an estimate.
   """
-  from bevodom_jax import sharding as sharding_lib
-  from bevodom_jax import train as train_lib
-
   mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
   state = train_lib.abstract_train_state(cfg, mesh)
   dat, rep = sharding_lib.data_sharded(mesh), sharding_lib.replicated(mesh)
@@ -823,24 +811,222 @@ class Options:
   allocator_batch: int = 0  # 0 -> the largest train batch
 
 
-def _config(name: str) -> config_lib.Config:
-  from experiments.configs import kitti as kitti_presets
+@dataclasses.dataclass
+class _Run:
+  """What the sections share: the options, the preset, the batches and the results so far."""
 
-  return kitti_presets.get_config(name)
+  opts: Options
+  get_config: Callable[[str], config_lib.Config]
+  log: Callable[[str], None]
+  allocator_runner: Callable[..., dict] | None
+  cfg: config_lib.Config  # the preset `opts.config`
+  batches: tuple[int, ...]  # the train batches (pairs)
+  cpu: bool
+  results: dict[str, Any]
+  limits: dict[str, Any] | None = None  # set by `_limits`
+  fast: bool = False  # set by `_columns_fast_path`
+  # The model, its variables and (images, K, cam_to_ego) at the largest batch (`_model`).
+  model: Any = None
+  variables: Any = None
+  inputs: tuple[jax.Array, ...] = ()
+
+  def place(self, row: dict[str, Any]) -> dict[str, Any]:
+    """`roofline(row, limits)` once the limits are measured, else the row as it is."""
+    return roofline(row, self.limits) if self.limits else row
 
 
-def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
+def _model(run: _Run) -> None:
+  """Builds and initialises the model once, at the largest batch (stages and inference)."""
+  if run.model is not None:
+    return
+  run.model = models.build_model(run.cfg.model)
+  run.inputs = tuple(jnp.asarray(x) for x in model_inputs(run.cfg.data, max(run.batches)))
+  run.variables = jax.jit(lambda key: run.model.init({"params": key, "dropout": key}, *run.inputs,
+                                                     train=False))(jax.random.key(0))
+
+
+def _limits(run: _Run) -> None:
+  """fp32 GEMM FLOP/s and copy bandwidth: the bounds every later row is placed against."""
+  opts = run.opts
+  sizes = tuple(opts.gemm_sizes) or ((1024, 2048) if run.cpu else (4096, 8192))
+  limits = {"gemm": measure_gemm(sizes, budget_s=opts.budget_s),
+            "bandwidth": measure_bandwidth(
+                opts.bandwidth_bytes or (256 * 2**20 if run.cpu else GIB), budget_s=opts.budget_s)}
+  run.limits = run.results["limits"] = limits
+  run.log(f"limits: fp32 GEMM {_fmt_num(limits['gemm']['flop_per_s'], 'FLOP/s')} (n = "
+          f"{limits['gemm']['n']}), bandwidth {_fmt_num(limits['bandwidth']['bytes_per_s'], 'B/s')}"
+          f" (copy into a donated buffer, in place: {limits['bandwidth']['in_place']})")
+
+
+def _kernels(run: _Run) -> None:
+  """Lift-splat and correlation variants at the `kernel_config` shapes, parity-checked first."""
+  opts, results, log = run.opts, run.results, run.log
+  kcfg = run.get_config(opts.kernel_config)
+  lss_cfg, image_hw = kcfg.model.lss, kcfg.data.image_hw
+  stride, r = kcfg.model.encoder.output_stride, kcfg.model.correlation.max_shift
+  halo = r if kcfg.model.correlation.halo else 0
+  log("parity: lift-splat variants vs the NumPy twin ...")
+  ls_parity = lift_splat_parity(lss_cfg, image_hw, stride, halo)
+  log("parity: correlation forms vs the NumPy twins (real shapes, / C, moveaxis) ...")
+  corr_parity = correlation_parity(r)
+  results["parity"] = {"lift_splat": ls_parity, "correlation": corr_parity}
+  for kind, table in results["parity"].items():
+    for variant, res in table.items():
+      log(f"  {kind}[{variant}]: {'ok' if res['ok'] else 'FAILED'} (max abs err "
+          f"{res['max_abs_err']:.2e})")
+  rows = bench_lift_splat(lss_cfg, image_hw, stride, num_images=opts.kernel_images,
+                          channels=lss_cfg.context_channels, halo=halo, budget_s=opts.budget_s,
+                          parity=ls_parity)
+  rows += bench_correlation(pairs=max(1, opts.kernel_images // 2),
+                            channels=lss_cfg.context_channels, max_shift=r,
+                            crop_shape=lss_cfg.crop_shape, grid_shape=lss_cfg.grid_shape,
+                            budget_s=opts.budget_s, parity=corr_parity)
+  rows = [row if row.get("skipped") else run.place(row) for row in rows]
+  results["kernels"] = rows
+  where = "crop+halo" if halo else "full"
+  results["defaults"] = {
+      "lift_splat": {"configured": lss_cfg.splat,
+                     "fastest": fastest_variant(rows, "lift_splat")},
+      "correlation": {"configured": correlation_lib.default_impl(), "backend":
+                      jax.default_backend(), "fastest_crop": fastest_variant(
+                          rows, "correlation", where="crop+halo"),
+                      "fastest_full": fastest_variant(rows, "correlation", where="full"),
+                      "model_uses": where}}
+  log(format_table(rows))
+
+
+def _columns_fast_path(run: _Run) -> None:
+  """Model inputs use the KITTI rig: the "columns" splat takes its fast branch (FLOPs counted
+  so)."""
+  image_hw = run.cfg.data.image_hw
+  run.fast = columns_fast_path(run.cfg.model, image_hw, *cameras(2, image_hw, seed=1))
+  run.results["columns_fast_path"] = run.fast
+
+
+def _stages(run: _Run) -> None:
+  """The model's stage methods, each timed on its own, after checking that they compose."""
+  _model(run)
+  cfg = run.cfg
+  run.log(f"stages ({run.opts.config}, B = {max(run.batches)} pairs): composition check ...")
+  composition = check_stage_composition(run.model, cfg.model, run.variables, *run.inputs)
+  chain = composition.pop("chain")
+  run.results["composition"] = composition
+  for impl, res in composition.items():
+    run.log(f"  stages with correlation[{impl}] == full model: {res['ok']}")
+  stage_rows = [run.place(row) for row in bench_stages(
+      chain, model_stages(cfg.model, cfg.data.image_hw), budget_s=run.opts.budget_s,
+      taken_branch=run.fast)]
+  run.results["stages"] = stage_rows
+  run.log(format_table(stage_rows))
+
+
+def _inference(run: _Run) -> None:
+  """The full model's forward pass: frames/s at batch 1 and at the largest batch."""
+  _model(run)
+  infer_batches = tuple(run.opts.inference_batches) or tuple(sorted({1, max(run.batches)}))
+  rows = [run.place(bench_inference(run.model, run.variables, run.cfg.data, b,
+                                    budget_s=run.opts.budget_s, taken_branch=run.fast))
+          for b in infer_batches]
+  run.results["inference"] = rows
+  run.log(format_table(rows))
+  for row in rows:
+    run.log(f"  inference B={row['pairs']}: {row['frames_per_s']:.2f} frames/s (pairs/s)")
+
+
+def _train(run: _Run) -> None:
+  """The train step on 1 device (every batch with "scaling"), then on 2, 4, .. devices."""
+  opts, cfg, batches, log = run.opts, run.cfg, run.batches, run.log
+  one_device = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
+  train_rows = []
+  for b in (batches if "scaling" in opts.sections else batches[:1]):
+    log(f"train step ({opts.config}, B = {b}, 1 device) ...")
+    train_rows.append(run.place(bench_train_step(cfg, one_device, b, budget_s=opts.budget_s,
+                                                 taken_branch=run.fast)))
+    log(f"  {train_rows[-1]['pairs_per_s']:.2f} pairs/s, compile "
+        f"{train_rows[-1]['compile_s']:.1f} s")
+  run.results["train"] = train_rows
+  if "scaling" in opts.sections and opts.devices > 1:
+    batch = max(batches)
+    device_rows = [r for r in train_rows if r["batch"] == batch]
+    n = 2
+    while n <= opts.devices:
+      if batch % n == 0:
+        mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=n))
+        log(f"train step ({opts.config}, B = {batch}, {n} devices) ...")
+        device_rows.append(bench_train_step(cfg, mesh, batch, budget_s=opts.budget_s,
+                                            taken_branch=run.fast))
+        log(f"  {device_rows[-1]['pairs_per_s']:.2f} pairs/s")
+      n *= 2
+    run.results["device_scaling"] = device_rows
+  log(format_table(train_rows + run.results.get("device_scaling", [])[1:]))
+
+
+def _memory(run: _Run) -> None:
+  """Shape-only compile of the `memory_config` train step at `memory_batch`: its peak memory."""
+  opts = run.opts
+  run.log(f"memory: shape-only compile of the {opts.memory_config} train step at batch "
+          f"{opts.memory_batch} ...")
+  memory = train_step_memory(run.get_config(opts.memory_config), opts.memory_batch)
+  run.results["memory"] = memory
+  run.log(f"  peak {memory['peak_bytes'] / GIB:.2f} GiB (compile {memory['compile_s']:.1f} s)")
+
+
+def _allocators(run: _Run) -> None:
+  """The train step in subprocesses with the default allocator and with tcmalloc (Linux CPU)."""
+  opts = run.opts
+  if run.allocator_runner is None or platform.system() != "Linux" or not run.cpu:
+    run.results["allocators"] = {"skipped": "Linux CPU only, and needs the CLI's subprocess runner"}
+    return
+  batch = opts.allocator_batch or max(run.batches)
+  # Interleaved (default, tcmalloc, default, tcmalloc) so that load from other processes on a
+  # shared machine hits both; the first run fills a compilation cache the others reuse.
+  runs: dict[str, Any] = {}
+  for name, preload in (("default", ""), ("tcmalloc", TCMALLOC_PATH)) * 2:
+    if preload and not os.path.exists(preload):
+      runs[name] = {"skipped": f"{preload} missing: apt-get install -y libtcmalloc-minimal4"}
+      continue
+    run.log(f"allocator {name}: train step in a subprocess ...")
+    row = run.allocator_runner(opts.config, batch, opts.budget_s, preload)
+    runs.setdefault(name, {"runs": []})["runs"].append(row)
+    if "median_s" in row:
+      run.log(f"  {name}: {batch / row['median_s']:.2f} pairs/s")
+  for name, entry in runs.items():
+    medians = [r["median_s"] for r in entry.get("runs", []) if "median_s" in r]
+    if medians:
+      entry["median_s"] = float(np.median(medians))
+      entry["pairs_per_s"] = batch / entry["median_s"]
+      entry["batch"] = batch
+  run.results["allocators"] = runs
+
+
+# The run, in order: (step, the sections that need it; None: every run). The limits are measured
+# whenever rows are placed against them; the fast-path flag is recorded on every run.
+_STEPS: tuple[tuple[Callable[[_Run], None], tuple[str, ...] | None], ...] = (
+    (_limits, ("limits", "kernels", "stages", "train")),
+    (_kernels, ("kernels",)),
+    (_columns_fast_path, None),
+    (_stages, ("stages",)),
+    (_inference, ("inference",)),
+    (_train, ("train", "scaling")),
+    (_memory, ("memory",)),
+    (_allocators, ("allocators",)),
+)
+
+
+def run_benchmark(opts: Options, *, get_config: Callable[[str], config_lib.Config],
+                  log: Callable[[str], None] = print,
                   allocator_runner: Callable[..., dict] | None = None) -> dict[str, Any]:
   """Runs the sections of `opts` and returns a JSON-ready dict (see README "Benchmarks").
 
+  `get_config(name) -> Config`: the presets `opts` names (the CLI passes
+  `experiments.configs.kitti.get_config`).
   `allocator_runner(config, batch, budget_s, preload) -> train row`: runs the train step in a
   subprocess with `LD_PRELOAD=preload` (the CLI passes one; without it the section is skipped).
   """
   unknown = set(opts.sections) - set(SECTIONS)
   if unknown:
     raise ValueError(f"benchmark sections: unknown {sorted(unknown)}; known: {SECTIONS}")
-  cpu = jax.default_backend() == "cpu"
-  cfg = _config(opts.config)
+  cfg = get_config(opts.config)
   default_batch = cfg.train.batch_size
   batches = tuple(opts.batches) or (
       (default_batch // 2, default_batch) if "scaling" in opts.sections and default_batch > 1
@@ -850,146 +1036,11 @@ def run_benchmark(opts: Options, *, log: Callable[[str], None] = print,
   log(f"machine: {results['machine']['cpu']} x{results['machine']['cpu_count']}, "
       f"{results['machine']['device_kind']} ({results['machine']['backend']}), allocator "
       f"{results['machine']['allocator']}")
-
-  limits = None
-  if "limits" in opts.sections or any(s in opts.sections for s in ("kernels", "stages", "train")):
-    sizes = tuple(opts.gemm_sizes) or ((1024, 2048) if cpu else (4096, 8192))
-    limits = {"gemm": measure_gemm(sizes, budget_s=opts.budget_s),
-              "bandwidth": measure_bandwidth(
-                  opts.bandwidth_bytes or (256 * 2**20 if cpu else GIB), budget_s=opts.budget_s)}
-    results["limits"] = limits
-    log(f"limits: fp32 GEMM {_fmt_num(limits['gemm']['flop_per_s'], 'FLOP/s')} (n = "
-        f"{limits['gemm']['n']}), bandwidth {_fmt_num(limits['bandwidth']['bytes_per_s'], 'B/s')}"
-        f" (copy into a donated buffer, in place: {limits['bandwidth']['in_place']})")
-  place = (lambda row: roofline(row, limits)) if limits else (lambda row: row)
-
-  if "kernels" in opts.sections:
-    kcfg = _config(opts.kernel_config)
-    lss_cfg, image_hw = kcfg.model.lss, kcfg.data.image_hw
-    stride, r = kcfg.model.encoder.output_stride, kcfg.model.correlation.max_shift
-    halo = r if kcfg.model.correlation.halo else 0
-    log("parity: lift-splat variants vs the NumPy twin ...")
-    ls_parity = lift_splat_parity(lss_cfg, image_hw, stride, halo)
-    log("parity: correlation forms vs the NumPy twins (real shapes, / C, moveaxis) ...")
-    corr_parity = correlation_parity(r)
-    results["parity"] = {"lift_splat": ls_parity, "correlation": corr_parity}
-    for kind, table in results["parity"].items():
-      for variant, res in table.items():
-        log(f"  {kind}[{variant}]: {'ok' if res['ok'] else 'FAILED'} (max abs err "
-            f"{res['max_abs_err']:.2e})")
-    rows = bench_lift_splat(lss_cfg, image_hw, stride, num_images=opts.kernel_images,
-                            channels=lss_cfg.context_channels, halo=halo, budget_s=opts.budget_s,
-                            parity=ls_parity)
-    rows += bench_correlation(pairs=max(1, opts.kernel_images // 2),
-                              channels=lss_cfg.context_channels, max_shift=r,
-                              crop_shape=lss_cfg.crop_shape, grid_shape=lss_cfg.grid_shape,
-                              budget_s=opts.budget_s, parity=corr_parity)
-    rows = [row if row.get("skipped") else place(row) for row in rows]
-    results["kernels"] = rows
-    where = "crop+halo" if halo else "full"
-    results["defaults"] = {
-        "lift_splat": {"configured": lss_cfg.splat,
-                       "fastest": fastest_variant(rows, "lift_splat")},
-        "correlation": {"configured": correlation_lib.default_impl(), "backend":
-                        jax.default_backend(), "fastest_crop": fastest_variant(
-                            rows, "correlation", where="crop+halo"),
-                        "fastest_full": fastest_variant(rows, "correlation", where="full"),
-                        "model_uses": where}}
-    log(format_table(rows))
-
-  # Model inputs use the KITTI rig: the "columns" splat takes its fast branch (FLOPs counted so).
-  fast = columns_fast_path(cfg.model, cfg.data.image_hw, *cameras(2, cfg.data.image_hw, seed=1))
-  results["columns_fast_path"] = fast
-  model = variables = None
-  if any(s in opts.sections for s in ("stages", "inference")):
-    from bevodom_jax import models
-
-    model = models.build_model(cfg.model)
-    images, K, cam_to_ego = (jnp.asarray(x) for x in model_inputs(cfg.data, max(batches)))
-    variables = jax.jit(lambda key: model.init({"params": key, "dropout": key}, images, K,
-                                               cam_to_ego, train=False))(jax.random.key(0))
-
-  if "stages" in opts.sections:
-    log(f"stages ({opts.config}, B = {max(batches)} pairs): composition check ...")
-    composition = check_stage_composition(model, cfg.model, variables, images, K, cam_to_ego)
-    chain = composition.pop("chain")
-    results["composition"] = composition
-    for impl, res in composition.items():
-      log(f"  stages with correlation[{impl}] == full model: {res['ok']}")
-    stage_rows = [place(row) for row in bench_stages(
-        chain, model_stages(cfg.model, cfg.data.image_hw), budget_s=opts.budget_s,
-        taken_branch=fast)]
-    results["stages"] = stage_rows
-    log(format_table(stage_rows))
-
-  if "inference" in opts.sections:
-    infer_batches = tuple(opts.inference_batches) or tuple(sorted({1, max(batches)}))
-    rows = [place(bench_inference(model, variables, cfg.data, b, budget_s=opts.budget_s,
-                                  taken_branch=fast)) for b in infer_batches]
-    results["inference"] = rows
-    log(format_table(rows))
-    for row in rows:
-      log(f"  inference B={row['pairs']}: {row['frames_per_s']:.2f} frames/s (pairs/s)")
-
-  if "train" in opts.sections or "scaling" in opts.sections:
-    from bevodom_jax import sharding as sharding_lib
-
-    one_device = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
-    train_rows = []
-    for b in (batches if "scaling" in opts.sections else batches[:1]):
-      log(f"train step ({opts.config}, B = {b}, 1 device) ...")
-      train_rows.append(place(bench_train_step(cfg, one_device, b, budget_s=opts.budget_s,
-                                               taken_branch=fast)))
-      log(f"  {train_rows[-1]['pairs_per_s']:.2f} pairs/s, compile "
-          f"{train_rows[-1]['compile_s']:.1f} s")
-    results["train"] = train_rows
-    if "scaling" in opts.sections and opts.devices > 1:
-      batch = max(batches)
-      device_rows = [r for r in train_rows if r["batch"] == batch]
-      n = 2
-      while n <= opts.devices:
-        if batch % n == 0:
-          mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=n))
-          log(f"train step ({opts.config}, B = {batch}, {n} devices) ...")
-          device_rows.append(bench_train_step(cfg, mesh, batch, budget_s=opts.budget_s,
-                                              taken_branch=fast))
-          log(f"  {device_rows[-1]['pairs_per_s']:.2f} pairs/s")
-        n *= 2
-      results["device_scaling"] = device_rows
-    log(format_table(train_rows + results.get("device_scaling", [])[1:]))
-
-  if "memory" in opts.sections:
-    log(f"memory: shape-only compile of the {opts.memory_config} train step at batch "
-        f"{opts.memory_batch} ...")
-    results["memory"] = train_step_memory(_config(opts.memory_config), opts.memory_batch)
-    log(f"  peak {results['memory']['peak_bytes'] / GIB:.2f} GiB (compile "
-        f"{results['memory']['compile_s']:.1f} s)")
-
-  if "allocators" in opts.sections:
-    if allocator_runner is None or platform.system() != "Linux" or not cpu:
-      results["allocators"] = {"skipped": "Linux CPU only, and needs the CLI's subprocess runner"}
-    else:
-      batch = opts.allocator_batch or max(batches)
-      # Interleaved (default, tcmalloc, default, tcmalloc) so that load from other processes on
-      # a shared machine hits both; the first run fills a compilation cache the others reuse.
-      runs: dict[str, Any] = {}
-      for name, preload in (("default", ""), ("tcmalloc", TCMALLOC_PATH)) * 2:
-        if preload and not os.path.exists(preload):
-          runs[name] = {"skipped": f"{preload} missing: apt-get install -y libtcmalloc-minimal4"}
-          continue
-        log(f"allocator {name}: train step in a subprocess ...")
-        row = allocator_runner(opts.config, batch, opts.budget_s, preload)
-        runs.setdefault(name, {"runs": []})["runs"].append(row)
-        if "median_s" in row:
-          log(f"  {name}: {batch / row['median_s']:.2f} pairs/s")
-      for name, entry in runs.items():
-        medians = [r["median_s"] for r in entry.get("runs", []) if "median_s" in r]
-        if medians:
-          entry["median_s"] = float(np.median(medians))
-          entry["pairs_per_s"] = batch / entry["median_s"]
-          entry["batch"] = batch
-      results["allocators"] = runs
-
+  run = _Run(opts=opts, get_config=get_config, log=log, allocator_runner=allocator_runner,
+             cfg=cfg, batches=batches, cpu=jax.default_backend() == "cpu", results=results)
+  for step, sections in _STEPS:
+    if sections is None or any(s in opts.sections for s in sections):
+      step(run)
   results["targets"] = targets(results)
   return results
 

@@ -1,7 +1,7 @@
 """What one serialized frame holds, how shards are named, and the dataset manifest.
 
 Shared by the writer (`data_prep.tfrecord_writer`, `data_prep.kitti`) and the reader
-(`bevodom_jax.input_pipeline`). Pure Python + NumPy: importing this module never imports
+(`bevodom_jax.data.input_pipeline`). Pure Python + NumPy: importing this module never imports
 TensorFlow.
 
 A dataset folder holds, per split (one split per sequence, named by the sequence):

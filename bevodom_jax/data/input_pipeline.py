@@ -38,9 +38,9 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from bevodom_jax import example_spec as spec
 from bevodom_jax import poses
 from bevodom_jax.config import DataConfig
+from bevodom_jax.data import example_spec as spec
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -64,7 +64,7 @@ def import_tf(threads: int = 2):
       pass
     if tf.config.get_visible_devices("GPU"):
       raise RuntimeError("TensorFlow sees a GPU; the input pipeline must not (initialise it via "
-                         "bevodom_jax.input_pipeline.import_tf before any other TF use)")
+                         "bevodom_jax.data.input_pipeline.import_tf before any other TF use)")
     try:
       tf.config.threading.set_intra_op_parallelism_threads(max(1, threads))
       tf.config.threading.set_inter_op_parallelism_threads(max(1, threads))
@@ -116,7 +116,8 @@ def pair_candidates(poses_3dof: np.ndarray, data_cfg: DataConfig) -> tuple[np.nd
   near: j != i (j > i for `pair_direction="forward"`) with planar distance in
   [pair_min_dist_m, pair_max_dist_m];
   rot: the same partners within pair_max_dist_m (min ignored) with |wrap(yaw_j - yaw_i)| in
-  [rotation_min_deg, rotation_max_deg]. Same rule as `data_prep.pairs.train_pair_candidates`.
+  [rotation_min_deg, rotation_max_deg]. Same rule as the NumPy twin
+  `bevodom_jax.reference.pairs.train_pair_candidates`.
   """
   p = np.asarray(poses_3dof, np.float64)
   dist = np.hypot(p[None, :, 0] - p[:, None, 0], p[None, :, 1] - p[:, None, 1])  # [i, j]
@@ -353,7 +354,7 @@ def normalize_images(images):
   For batches from `train_dataset(..., normalize=False)`: the same values as the host path
   (x * 1 / (255 std) - mean / std in float32) at a quarter of the host->device bytes.
   """
-  import jax.numpy as jnp
+  import jax.numpy as jnp  # here only: the dataset build (data_prep) imports this module JAX-free
 
   scale = jnp.asarray(1.0 / (255.0 * IMAGENET_STD), jnp.float32)
   offset = jnp.asarray(-IMAGENET_MEAN / IMAGENET_STD, jnp.float32)
@@ -553,14 +554,7 @@ def eval_dataset(tfrecord_root: str, data_cfg: DataConfig, sequence: str, *, bat
 
 
 # ---------------------------------------------------------------------------------------------
-# Host batch -> global array, benchmark.
-
-
-def make_global_batch(batch: dict[str, np.ndarray], sharding) -> dict[str, Any]:
-  """Host-local batch dict -> global `jax.Array`s split on the leading axis by `sharding`."""
-  import jax
-
-  return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+# Benchmark.
 
 
 def benchmark_pipeline(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int = 16,

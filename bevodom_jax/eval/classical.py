@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Iterable
 
+import cv2
 import numpy as np
 
 from bevodom_jax import poses as poses_lib
@@ -47,7 +48,6 @@ class ClassicalVOParams:
 
 
 def _as_gray_u8(frame: Any) -> np.ndarray:
-  import cv2
   img = np.asarray(frame)
   if img.ndim == 3 and img.shape[2] == 3:
     img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
@@ -62,7 +62,6 @@ def _as_gray_u8(frame: Any) -> np.ndarray:
 
 def detect_features(gray: np.ndarray, params: ClassicalVOParams) -> np.ndarray:
   """FAST corners, the strongest per grid cell, f32[N, 1, 2] pixel coordinates."""
-  import cv2
   fast = cv2.FastFeatureDetector_create(threshold=params.fast_threshold, nonmaxSuppression=True)
   keypoints = fast.detect(gray, None)
   h, w = gray.shape
@@ -82,7 +81,6 @@ def detect_features(gray: np.ndarray, params: ClassicalVOParams) -> np.ndarray:
 def track_features(gray0: np.ndarray, gray1: np.ndarray, points0: np.ndarray,
                    params: ClassicalVOParams) -> tuple[np.ndarray, np.ndarray]:
   """KLT from frame 0 to frame 1 with a forward-backward check -> (p0 f32[M, 2], p1 f32[M, 2])."""
-  import cv2
   if points0.shape[0] == 0:
     return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
   lk = dict(winSize=(params.klt_window, params.klt_window), maxLevel=params.klt_levels,
@@ -110,7 +108,6 @@ def estimate_pair(gray0: np.ndarray, gray1: np.ndarray, K: Any,
     or (None, reason) when the pair gives no pose ("few_tracks", "essential_failed",
     "few_inliers").
   """
-  import cv2
   K = np.asarray(K, dtype=np.float64)
   if K.shape != (3, 3):
     raise ValueError(f"K: expected f64[3, 3], got {K.shape}")

@@ -20,11 +20,14 @@ import numpy as np
 from tqdm import tqdm
 
 from bevodom_jax import config as config_lib
-from bevodom_jax import geometry
-from bevodom_jax import metrics as metrics_lib
-from bevodom_jax import plots
+from bevodom_jax import io_utils
 from bevodom_jax import poses
-from bevodom_jax import trajectory_io
+from bevodom_jax.data import input_pipeline
+from bevodom_jax.eval import classical
+from bevodom_jax.eval import metrics as metrics_lib
+from bevodom_jax.eval import plots
+from bevodom_jax.eval import trajectory_io
+from data_prep import kitti_layout
 
 METHODS = ("bev_odom", "classical", "mean_motion")
 _METHOD_TITLES = {"bev_odom": "BEV-ODOM (ours, no scale alignment)",
@@ -33,13 +36,6 @@ _METHOD_TITLES = {"bev_odom": "BEV-ODOM (ours, no scale alignment)",
 
 # predict_fn(batch) -> f[B, 3] (x, y, yaw) of T_{t+1<-t} for every row of the batch.
 PredictFn = Callable[[dict[str, np.ndarray]], np.ndarray]
-
-
-def se2_to_se3(xyyaw: np.ndarray) -> np.ndarray:
-  """f[..., 3] (x, y, yaw) -> f64[..., 4, 4] planar rigid transforms."""
-  xyyaw = np.asarray(xyyaw, np.float64)
-  return np.asarray(geometry.se3_from_3dof(xyyaw[..., 0], xyyaw[..., 1], xyyaw[..., 2]),
-                    np.float64)
 
 
 # Pairs whose GT moves less than this are left out of the log2 scale error (stops: the ratio of
@@ -82,16 +78,9 @@ def predict_sequence(predict_fn: PredictFn, batches: Iterable[dict[str, np.ndarr
   return out
 
 
-def _relative_to_first(poses: np.ndarray) -> np.ndarray:
-  return np.linalg.inv(poses[0]) @ poses
-
-
 def _classical_rel(kitti_root: str, sequence: str, frame_indices: np.ndarray,
                    rel_gt_ego: np.ndarray, cam_to_ego: np.ndarray) -> np.ndarray:
   """Classical VO on the native-resolution frames, in the ego frame, first-10 m scaled."""
-  from bevodom_jax import classical
-  from data_prep import kitti_layout
-
   seq = kitti_layout.load_sequence(kitti_root, sequence)
   frames = (kitti_layout.load_image_rgb(seq.image_paths[i]) for i in frame_indices)
   rel_cam = classical.run_classical(
@@ -105,9 +94,6 @@ def _classical_rel(kitti_root: str, sequence: str, frame_indices: np.ndarray,
 def evaluate(cfg: config_lib.Config, predict_fn: PredictFn, tfrecord_root: str, kitti_root: str,
              out_dir: str, *, baselines: bool | None = None) -> dict[str, Any]:
   """Evaluates every `cfg.data.test_sequences` entry; returns (and writes) metrics.json's dict."""
-  from bevodom_jax import input_pipeline
-  from data_prep import kitti_layout
-
   baselines = cfg.eval.baselines if baselines is None else baselines
   os.makedirs(out_dir, exist_ok=True)
   all_metrics: dict[str, Any] = {}
@@ -116,13 +102,14 @@ def evaluate(cfg: config_lib.Config, predict_fn: PredictFn, tfrecord_root: str, 
     data = input_pipeline.eval_dataset(tfrecord_root, cfg.data, sequence,
                                        batch_size=cfg.eval.batch_size, frame_step=step)
     seq_meta = kitti_layout.load_sequence(kitti_root, sequence)
-    gt = _relative_to_first(data.ego_poses)  # 6-DoF ego poses of the evaluated frames
+    gt = poses.relative_to_first(data.ego_poses)  # 6-DoF ego poses of the evaluated frames
     rel_gt = np.linalg.inv(gt[1:]) @ gt[:-1]  # T_{k+1<-k}, 6-DoF
-    rel = {"bev_odom": se2_to_se3(predict_sequence(
+    rel = {"bev_odom": poses.se3_from_xyyaw(predict_sequence(
         predict_fn, data, data.num_pairs, data.num_batches, desc=f"eval {sequence}"))}
     if baselines:
       mean = input_pipeline.mean_motion(tfrecord_root, cfg.data.train_sequences, step)
-      rel["mean_motion"] = np.broadcast_to(se2_to_se3(mean), rel["bev_odom"].shape).copy()
+      rel["mean_motion"] = np.broadcast_to(poses.se3_from_xyyaw(mean),
+                                           rel["bev_odom"].shape).copy()
       rel["classical"] = _classical_rel(kitti_root, sequence, data.frame_indices, rel_gt,
                                         seq_meta.cam_to_ego)
     # Scored on exactly the camera-0 trajectories written to the files (the devkit convention),
@@ -154,8 +141,9 @@ def evaluate(cfg: config_lib.Config, predict_fn: PredictFn, tfrecord_root: str, 
       for dof in ("3dof", "6dof"):
         method_metrics[dof].update(frame_step=step, num_pairs=int(data.num_pairs))
     all_metrics[sequence] = seq_metrics
-  _write_json(os.path.join(out_dir, "metrics.json"), all_metrics)
-  _write_text(os.path.join(out_dir, "report.md"), report_markdown(all_metrics, cfg))
+  io_utils.write_atomic(os.path.join(out_dir, "metrics.json"),
+                        json.dumps(_json_ready(all_metrics), indent=2) + "\n")
+  io_utils.write_atomic(os.path.join(out_dir, "report.md"), report_markdown(all_metrics, cfg))
   return all_metrics
 
 
@@ -204,23 +192,14 @@ def report_markdown(all_metrics: dict[str, Any], cfg: config_lib.Config) -> str:
   return "\n".join(lines) + "\n"
 
 
-def _write_text(path: str, text: str) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w") as f:
-    f.write(text)
-  os.replace(tmp, path)
-
-
-def _write_json(path: str, obj: Any) -> None:
-  def clean(x):
-    if isinstance(x, dict):
-      return {k: clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-      return [clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-      return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.integer):
-      return int(x)
-    return x
-
-  _write_text(path, json.dumps(clean(obj), indent=2) + "\n")
+def _json_ready(x: Any) -> Any:
+  """NumPy scalars -> Python numbers, non-finite floats -> None (JSON null), recursively."""
+  if isinstance(x, dict):
+    return {k: _json_ready(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_json_ready(v) for v in x]
+  if isinstance(x, (np.floating, float)):
+    return float(x) if math.isfinite(float(x)) else None
+  if isinstance(x, np.integer):
+    return int(x)
+  return x

@@ -16,13 +16,14 @@ renamed into place.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
 from typing import Any
 
 import numpy as np
+
+from bevodom_jax import io_utils
 
 FORMAT = "bevodom_jax-params"
 VERSION = 1
@@ -63,14 +64,6 @@ def _variables_of(state: Any) -> dict[str, Any]:
                   f"{type(state).__name__}")
 
 
-def _sha256(path: str) -> str:
-  h = hashlib.sha256()
-  with open(path, "rb") as f:
-    for chunk in iter(lambda: f.read(1 << 20), b""):
-      h.update(chunk)
-  return h.hexdigest()
-
-
 def export_params(state: Any, path: str | os.PathLike, *, config: dict[str, Any] | None = None
                   ) -> str | None:
   """Writes `state`'s params and batch_stats to the directory `path` (process 0 only).
@@ -96,7 +89,7 @@ def export_params(state: Any, path: str | os.PathLike, *, config: dict[str, Any]
     name = f"{i:05d}.npy"
     np.save(os.path.join(tmp, name), np.ascontiguousarray(stored), allow_pickle=False)
     arrays.append({"key": key, "file": name, "shape": list(value.shape), "dtype": dtype.name,
-                   "sha256": _sha256(os.path.join(tmp, name))})
+                   "sha256": io_utils.sha256_file(os.path.join(tmp, name))})
   manifest = {"format": FORMAT, "version": VERSION, "arrays": arrays, "config": config or {}}
   with open(os.path.join(tmp, "manifest.json"), "w") as f:
     json.dump(manifest, f, indent=1)
@@ -129,7 +122,7 @@ def load_params(path: str | os.PathLike, *, verify: bool = True) -> dict[str, An
   flat = {}
   for entry in manifest["arrays"]:
     file = os.path.join(path, entry["file"])
-    if verify and _sha256(file) != entry["sha256"]:
+    if verify and io_utils.sha256_file(file) != entry["sha256"]:
       raise ValueError(f"{file}: sha256 mismatch for {entry['key']!r} (damaged export)")
     value = np.load(file, allow_pickle=False)
     dtype_name = entry["dtype"]

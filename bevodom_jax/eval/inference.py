@@ -2,11 +2,11 @@
 
 - `make_predict_fn(cfg, state)`: batch dict -> f[B, 3] (x, y, yaw) of `T_{t+1<-t}`, run on this
   process's own devices (evaluation runs on process 0 alone).
-- `make_periodic_eval(cfg)`: the `eval_fn(state, step)` that `train.train_and_evaluate` calls.
+- `make_periodic_eval(cfg)`: the `eval_fn(state, step)` that `train.loop.train_and_evaluate` calls.
 - `load_state(cfg, checkpoint)`: the train state of a checkpoints folder or one step folder;
   raises `CheckpointLoadError` on any problem the user can fix.
 
-Importing this module never imports TensorFlow (`bevodom_jax.input_pipeline` does so lazily).
+Importing this module never imports TensorFlow (`bevodom_jax.data.input_pipeline` does so lazily).
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ import jax
 import numpy as np
 from jax.sharding import Mesh
 
-from bevodom_jax import checkpoint as checkpoint_lib
 from bevodom_jax import config as config_lib
-from bevodom_jax import input_pipeline
 from bevodom_jax import poses as poses_lib
-from bevodom_jax import sharding as sharding_lib
-from bevodom_jax import train as train_lib
+from bevodom_jax.data import input_pipeline
+from bevodom_jax.train import checkpoint as checkpoint_lib
+from bevodom_jax.train import sharding as sharding_lib
+from bevodom_jax.train import step as train_lib
 
 
 class CheckpointLoadError(ValueError):

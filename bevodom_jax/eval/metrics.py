@@ -34,18 +34,9 @@ _MIN_DISPLACEMENT_M = 1e-9
 _CAM_TO_EGO_ROT = poses_lib.CAM_TO_EGO[:3, :3]
 
 
-def _as_poses(poses: Any, name: str) -> np.ndarray:
-  poses = np.asarray(poses, dtype=np.float64)
-  if poses.ndim != 3 or poses.shape[1:] != (4, 4):
-    raise ValueError(f"{name}: expected f64[N, 4, 4] poses, got shape {poses.shape}")
-  if not np.all(np.isfinite(poses)):
-    raise ValueError(f"{name}: poses contain NaN or inf")
-  return poses
-
-
 def _check_pair(gt: Any, est: Any) -> tuple[np.ndarray, np.ndarray]:
-  gt = _as_poses(gt, "gt")
-  est = _as_poses(est, "est")
+  gt = poses_lib.as_trajectory(gt, "gt")
+  est = poses_lib.as_trajectory(est, "est")
   if gt.shape != est.shape:
     raise ValueError(f"gt and est must have the same number of poses, got {gt.shape[0]} and "
                      f"{est.shape[0]}")
@@ -67,7 +58,7 @@ def chain_relative(rel: Any) -> np.ndarray:
     correct order).
   """
   # General inverse: tolerates slightly non-orthonormal inputs.
-  return poses_lib.chain_relative(_as_poses(rel, "rel"))
+  return poses_lib.chain_relative(poses_lib.as_trajectory(rel, "rel"))
 
 
 def chain_relative_authors(rel: Any, *, include_identity: bool = True) -> np.ndarray:
@@ -83,7 +74,7 @@ def chain_relative_authors(rel: Any, *, include_identity: bool = True) -> np.nda
   Returns:
     f64[M+1, 4, 4] (or f64[M, 4, 4] without the identity).
   """
-  rel = _as_poses(rel, "rel")
+  rel = poses_lib.as_trajectory(rel, "rel")
   poses = [np.eye(4)]
   for k in range(rel.shape[0]):
     poses.append(poses[-1] @ rel[k])
@@ -93,7 +84,7 @@ def chain_relative_authors(rel: Any, *, include_identity: bool = True) -> np.nda
 
 def relative_from_absolute(poses: Any) -> np.ndarray:
   """`f64[N, 4, 4]` absolute -> `f64[N-1, 4, 4]` relative `T_{k+1<-k} = inv(P_{k+1}) P_k`."""
-  return poses_lib.relative_from_absolute(_as_poses(poses, "poses"))
+  return poses_lib.relative_from_absolute(poses_lib.as_trajectory(poses, "poses"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -102,7 +93,7 @@ def relative_from_absolute(poses: Any) -> np.ndarray:
 
 def trajectory_distances(poses: Any) -> np.ndarray:
   """Cumulative path length `f64[N]` (devkit `trajectoryDistances`), 0 at the first pose."""
-  poses = _as_poses(poses, "poses")
+  poses = poses_lib.as_trajectory(poses, "poses")
   steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
   return np.concatenate([[0.0], np.cumsum(steps)])
 
@@ -319,12 +310,12 @@ def planar_3dof(poses: Any) -> np.ndarray:
     f64[N, 4, 4] planar poses.
   """
   # ZYX Euler: R = Rz(yaw) Ry(pitch) Rx(roll); yaw = atan2(R10, R00).
-  return poses_lib.planar_se3(_as_poses(poses, "poses"))
+  return poses_lib.planar_se3(poses_lib.as_trajectory(poses, "poses"))
 
 
 def cam_axes_to_ego_axes(poses: Any) -> np.ndarray:
   """Conjugate camera-convention poses by the camera->ego axis rotation, `C P C^-1`."""
-  return poses_lib.cam_to_ego_frame(_as_poses(poses, "poses"), poses_lib.CAM_TO_EGO)
+  return poses_lib.cam_to_ego_frame(poses_lib.as_trajectory(poses, "poses"), poses_lib.CAM_TO_EGO)
 
 
 def _metrics_block(gt: np.ndarray, est: np.ndarray, segment_m: float) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""Evaluation figures (matplotlib, Agg backend, host only): trajectories and scale drift."""
+"""Evaluation figures (matplotlib, Agg backend, host only): trajectories, scale drift, learning
+curves."""
 
 from __future__ import annotations
 
@@ -6,22 +7,36 @@ import os
 from typing import Any, Mapping
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from bevodom_jax import io_utils
 
 
-def _new_figure(figsize: tuple[float, float]):
-  # A bare Figure on the Agg canvas: no pyplot, no global backend switch, no display.
-  from matplotlib.backends.backend_agg import FigureCanvasAgg
-  from matplotlib.figure import Figure
+def _new_figure(figsize: tuple[float, float], columns: int = 1):
+  """(figure, its axes): one axes, or a row of `columns` axes.
+
+  A bare Figure on the Agg canvas: no pyplot, no global backend switch, no display.
+  """
   fig = Figure(figsize=figsize)
   FigureCanvasAgg(fig)
-  return fig, fig.add_subplot(1, 1, 1)
+  return fig, fig.add_subplot(1, 1, 1) if columns == 1 else fig.subplots(1, columns)
 
 
 def _save_atomic(fig, path: str | os.PathLike) -> None:
   with io_utils.atomic_path(path, suffix=".png") as tmp:
     fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+
+
+def _finish(fig, ax, path: str | os.PathLike, xlabel: str, ylabel: str, title: str) -> None:
+  """Labels, grid, legend and title of a one-axes figure; saves it to `path`."""
+  ax.set_xlabel(xlabel)
+  ax.set_ylabel(ylabel)
+  ax.grid(True, alpha=0.3)
+  ax.legend(loc="best", fontsize=8)
+  if title:
+    ax.set_title(title)
+  _save_atomic(fig, path)
 
 
 def _as_xy(xy: Any, what: str) -> np.ndarray:
@@ -48,13 +63,7 @@ def plot_trajectories(path_png: str | os.PathLike, estimates: Mapping[str, Any],
     ax.plot(xy[:, 0], xy[:, 1], lw=1.3, label=name)
   ax.plot(gt_xy[0, 0], gt_xy[0, 1], marker="o", color="red", ms=8, ls="none", label="start")
   ax.set_aspect("equal", adjustable="datalim")
-  ax.set_xlabel("x [m]")
-  ax.set_ylabel("y [m]")
-  ax.grid(True, alpha=0.3)
-  ax.legend(loc="best", fontsize=8)
-  if title:
-    ax.set_title(title)
-  _save_atomic(fig, path_png)
+  _finish(fig, ax, path_png, "x [m]", "y [m]", title)
 
 
 def plot_scale_drift(path_png: str | os.PathLike, series: Mapping[str, tuple[Any, Any]],
@@ -75,13 +84,7 @@ def plot_scale_drift(path_png: str | os.PathLike, series: Mapping[str, tuple[Any
       raise ValueError(f"{name}: {pos.shape[0]} positions for {val.shape[0]} scale factors")
     mean_abs = float(np.mean(np.abs(val))) if val.size else float("nan")
     ax.plot(pos, val, lw=1.2, label=f"{name} (D = {mean_abs:.4f})")
-  ax.set_xlabel("GT path distance [m]")
-  ax.set_ylabel("log2 scale factor")
-  ax.grid(True, alpha=0.3)
-  ax.legend(loc="best", fontsize=8)
-  if title:
-    ax.set_title(title)
-  _save_atomic(fig, path_png)
+  _finish(fig, ax, path_png, "GT path distance [m]", "log2 scale factor", title)
 
 
 def plot_learning_curves(path: str | os.PathLike, series: Mapping[str, list[dict]]) -> None:
@@ -90,12 +93,7 @@ def plot_learning_curves(path: str | os.PathLike, series: Mapping[str, list[dict
   `series`: variant -> rows with "minutes", "trans_err_m", "log2_scale_err" and the mean-motion
   predictor's "mean_motion/trans_err_m", "mean_motion/log2_scale_err" (drawn dashed).
   """
-  from matplotlib.figure import Figure
-  from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-  fig = Figure(figsize=(11, 4.2))
-  FigureCanvasAgg(fig)
-  axes = fig.subplots(1, 2)
+  fig, axes = _new_figure((11, 4.2), columns=2)
   for ax, key, title in ((axes[0], "trans_err_m", "per-pair translation error (m)"),
                          (axes[1], "log2_scale_err", "per-pair |log2 scale error|")):
     for index, (name, rows) in enumerate(series.items()):

@@ -20,15 +20,6 @@ from bevodom_jax import poses as poses_lib
 _ORTHONORMAL_TOL = 1e-4
 
 
-def _check_poses(poses: Any, what: str) -> np.ndarray:
-  poses = np.asarray(poses, dtype=np.float64)
-  if poses.ndim != 3 or poses.shape[1:] != (4, 4):
-    raise ValueError(f"{what}: expected poses f64[N, 4, 4], got shape {poses.shape}")
-  if not np.all(np.isfinite(poses)):
-    raise ValueError(f"{what}: poses contain NaN or inf")
-  return poses
-
-
 def _data_lines(path: str | os.PathLike):
   """(line number, stripped text) of non-empty, non-comment lines."""
   with open(path) as f:
@@ -58,7 +49,7 @@ def _parse_floats(path, number: int, text: str, count: int, layout: str) -> np.n
 
 def write_kitti(path: str | os.PathLike, poses: Any) -> None:
   """Write f64[N, 4, 4] poses as KITTI lines (row-major 3x4, `%.9e`)."""
-  poses = _check_poses(poses, os.fspath(path))
+  poses = poses_lib.as_trajectory(poses, os.fspath(path))
   lines = [" ".join(f"{v:.9e}" for v in p[:3, :4].reshape(-1)) for p in poses]
   io_utils.write_atomic(path, "".join(line + "\n" for line in lines), fsync=True)
 
@@ -117,7 +108,7 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
 
 def write_tum(path: str | os.PathLike, times: Any, poses: Any) -> None:
   """Write TUM lines `timestamp tx ty tz qx qy qz qw` for f64[N] times and f64[N, 4, 4] poses."""
-  poses = _check_poses(poses, os.fspath(path))
+  poses = poses_lib.as_trajectory(poses, os.fspath(path))
   times = np.asarray(times, dtype=np.float64).reshape(-1)
   if times.shape[0] != poses.shape[0]:
     raise ValueError(f"{os.fspath(path)}: {times.shape[0]} timestamps for {poses.shape[0]} poses")
@@ -157,7 +148,7 @@ def read_tum(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 
 def cam0_to_ego_trajectory(poses_cam0: Any, cam_to_ego: Any, cam2_offset: Any) -> np.ndarray:
   """Ego poses `E_i = C @ (P0_i @ [I | -t2]) @ inv(C)` (DESIGN.md), f64[N, 4, 4]."""
-  return poses_lib.cam0_to_ego(_check_poses(poses_cam0, "poses_cam0"), cam2_offset, cam_to_ego)
+  return poses_lib.cam0_to_ego(poses_lib.as_trajectory(poses_cam0, "poses_cam0"), cam2_offset, cam_to_ego)
 
 
 def ego_to_cam0_trajectory(ego_poses: Any, cam_to_ego: Any, cam2_offset: Any) -> np.ndarray:
@@ -173,5 +164,5 @@ def ego_to_cam0_trajectory(ego_poses: Any, cam_to_ego: Any, cam2_offset: Any) ->
   Returns:
     f64[N, 4, 4].
   """
-  poses_cam0 = poses_lib.ego_to_cam0(_check_poses(ego_poses, "ego_poses"), cam2_offset, cam_to_ego)
+  poses_cam0 = poses_lib.ego_to_cam0(poses_lib.as_trajectory(ego_poses, "ego_poses"), cam2_offset, cam_to_ego)
   return poses_lib.relative_to_first(poses_cam0)

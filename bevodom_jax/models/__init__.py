@@ -1,4 +1,11 @@
-"""Learned parts of BEV-ODOM (Flax Linen) and `build_model(model_cfg)`."""
+"""Stage 2, the model: learned parts of BEV-ODOM (Flax Linen) and `build_model(model_cfg)`.
+
+Modules, in reading order: `resnet` (the ResNet backbone), `fpn` (SECOND-FPN neck), `depth_net`
+(depth distribution and context, camera-aware, deformable conv), `compact` (the small CPU
+encoder in place of the three), `pose_decoder` (the MLP head), `flow_fit` (the parameter-free
+read-out), `bevodom` (`BEVOdom`: the wiring of the stages, with `bevodom_jax.lss` and
+`bevodom_jax.correlation`).
+"""
 
 from __future__ import annotations
 

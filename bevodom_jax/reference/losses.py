@@ -1,4 +1,4 @@
-"""NumPy twin of `bevodom_jax.losses` (loops, float64), written from the definitions in
+"""NumPy twin of `bevodom_jax.train.losses` (loops, float64), written from the definitions in
 docs/reference.md §5.2."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 
 
 def pose_loss(xy, cossin, target_3dof, rotation_form: str, rotation_weight: float, mask=None):
-  """Returns (loss, terms) like `bevodom_jax.losses.pose_loss`, one example at a time."""
+  """Returns (loss, terms) like `bevodom_jax.train.losses.pose_loss`, one example at a time."""
   xy = np.asarray(xy, np.float64)
   cossin = np.asarray(cossin, np.float64)
   target_3dof = np.asarray(target_3dof, np.float64)

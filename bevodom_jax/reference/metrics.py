@@ -1,4 +1,4 @@
-"""Loop twin of `bevodom_jax.metrics`, written independently for parity tests.
+"""Loop twin of `bevodom_jax.eval.metrics`, written independently for parity tests.
 
 The KITTI part follows the C++ devkit (`evaluate_odometry.cpp`: trajectoryDistances,
 lastFrameFromSegmentLength, rotationError, translationError, calcSequenceErrors) line by line;

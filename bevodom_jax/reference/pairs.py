@@ -1,4 +1,6 @@
-"""Training-pair candidates and sampling, evaluation pairs (NumPy, host side).
+"""NumPy twin of the pair rules of `bevodom_jax.data.input_pipeline`: training-pair candidates
+and sampling, evaluation pairs (host side; tests/test_input_pipeline.py checks
+`pair_candidates` against `train_pair_candidates`).
 
 The authors' rule (docs/reference.md §6): per frame i, a list of frames within the distance band
 ("nearby") and a list of large-rotation frames; idx1 is drawn over frames that have a candidate,

@@ -21,6 +21,11 @@ import jax
 
 from bevodom_jax import config as config_lib
 
+try:  # jax internals: `running_in_cloud_tpu_vm` is set when `import jax` found TPU chips and libtpu
+  from jax._src import cloud_tpu_init
+except ImportError:  # their layout changed: `detect_environment` falls back to the TPU variables
+  cloud_tpu_init = None
+
 logger = logging.getLogger(__name__)
 
 _initialized_by_us = False
@@ -33,14 +38,11 @@ def detect_environment() -> str | None:
   if "SLURM_JOB_ID" in os.environ and int(os.environ.get("SLURM_NTASKS", "1") or 1) > 1 and (
       "SLURM_PROCID" in os.environ):
     return "slurm"
-  try:
-    from jax._src import cloud_tpu_init  # set when `import jax` found TPU chips and libtpu
-
+  if cloud_tpu_init is not None:
     if cloud_tpu_init.running_in_cloud_tpu_vm:
       return "tpu"
-  except ImportError:  # layout of jax internals changed: fall back to the TPU env variables
-    if os.environ.get("TPU_WORKER_HOSTNAMES") or os.environ.get("CLOUD_TPU_TASK_ID"):
-      return "tpu"
+  elif os.environ.get("TPU_WORKER_HOSTNAMES") or os.environ.get("CLOUD_TPU_TASK_ID"):
+    return "tpu"
   return None
 
 

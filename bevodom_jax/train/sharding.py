@@ -51,11 +51,6 @@ def replicated_like(tree: Any, mesh: Mesh) -> Any:
   return jax.tree.map(lambda _: replicated(mesh), tree)
 
 
-def data_sharded_like(tree: Any, mesh: Mesh) -> Any:
-  """A batch sharding for every leaf of `tree` (a batch dict)."""
-  return jax.tree.map(lambda _: data_sharded(mesh), tree)
-
-
 def put_replicated(tree: Any, mesh: Mesh) -> Any:
   """Host values (NumPy, scalars, typed PRNG keys) -> arrays replicated on `mesh`.
 

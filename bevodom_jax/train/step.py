@@ -1,8 +1,8 @@
-"""Training: `TrainState`, optimiser, the sharded train/eval steps and `train_and_evaluate`.
+"""The train state, the optimiser and the sharded train/eval steps (`train_and_evaluate` runs them).
 
-Data parallelism over one `('data',)` mesh (`bevodom_jax.sharding`): params, BatchNorm statistics
-and optimiser state replicated, batches sharded on their leading axis. The step body is written
-once and runs in two forms:
+Data parallelism over one `('data',)` mesh (`bevodom_jax.train.sharding`): params, BatchNorm
+statistics and optimiser state replicated, batches sharded on their leading axis. The step body is
+written once and runs in two forms:
 
 - "shard_map" (default, `train.step_form`): `jax.shard_map` over `'data'`; the body sees the
   device-local batch, casts the params to device-varying, and reduces gradients and metrics with
@@ -21,28 +21,20 @@ distribution); the equality tests run with dropout off.
 from __future__ import annotations
 
 import functools
-import hashlib
 import inspect
-import json
-import logging
-import os
-import time
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import flax
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from jax.sharding import Mesh, PartitionSpec as P
 
-from bevodom_jax import checkpoint as checkpoint_lib
 from bevodom_jax import config as config_lib
-from bevodom_jax import distributed
-from bevodom_jax import sharding as sharding_lib
-from bevodom_jax import writer as writer_lib
-
-logger = logging.getLogger(__name__)
+from bevodom_jax import models
+from bevodom_jax import poses
+from bevodom_jax.train import losses
+from bevodom_jax.train import sharding as sharding_lib
 
 Batch = dict[str, Any]
 # Batch fields the train step reads (the input pipeline may send more; they are ignored).
@@ -122,8 +114,6 @@ def _optimizer_cfg(train_cfg: config_lib.TrainConfig) -> config_lib.TrainConfig:
 
 def build_model(model_cfg: config_lib.ModelConfig, bn_axis_name: str | None = None):
   """`models.build_model`, with BatchNorm reducing over `bn_axis_name` when given."""
-  from bevodom_jax import models
-
   if bn_axis_name is None:
     return models.build_model(model_cfg)
   if "bn_axis_name" not in inspect.signature(models.build_model).parameters:
@@ -139,8 +129,7 @@ def dummy_inputs(data_cfg: config_lib.DataConfig, batch: int = 1) -> tuple[jax.A
   images = jnp.zeros((batch, 2, height, width, 3), jnp.float32)
   K = jnp.array([[width, 0.0, (width - 1) / 2], [0.0, width, (height - 1) / 2], [0.0, 0.0, 1.0]],
                 jnp.float32)
-  # Camera (x right, y down, z forward) -> ego (x forward, y left, z up); DESIGN.md "Frames".
-  cam_to_ego = jnp.array([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], jnp.float32)
+  cam_to_ego = jnp.asarray(poses.CAM_TO_EGO, jnp.float32)
   return images, jnp.broadcast_to(K, (batch, 3, 3)), jnp.broadcast_to(cam_to_ego, (batch, 4, 4))
 
 
@@ -213,8 +202,6 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     (new state, metrics): scalar global-batch means: `loss` and every loss term, `grad_norm`,
     `param_norm`, `lr` (the rate this update used), `finite` (loss and gradients finite).
   """
-  from bevodom_jax import losses
-
   rng = jax.random.fold_in(rng, state.step)
   if axis_name is not None:
     rng = jax.random.fold_in(rng, jax.lax.axis_index(axis_name))
@@ -268,8 +255,6 @@ def eval_step(state: TrainState, batch: Batch, *, model, loss_cfg,
     (pose {"xy": f32[B, 2], "cossin": f32[B, 2]} for the rows of `batch` (sharded like it),
     metrics: the loss terms as masked means over the GLOBAL batch, and `count` (real rows)).
   """
-  from bevodom_jax import losses
-
   variables = {"params": state.params, "batch_stats": state.batch_stats}
   pose, _ = model.apply(variables, batch["images"], batch["K"], batch["cam_to_ego"], train=False)
   pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
@@ -353,207 +338,3 @@ def select_batch(batch: Batch, keys: tuple[str, ...]) -> Batch:
     raise KeyError(f"batch: missing field(s) {missing}; got {sorted(batch)} (DESIGN.md 'Batch "
                    "dict')")
   return {k: batch[k] for k in keys if k in batch}
-
-
-# ---------------------------------------------------------------------------------------------
-# The loop.
-
-
-class NonFiniteError(FloatingPointError):
-  """Loss or gradients became NaN/inf; the message names the step."""
-
-
-def _manifest_hash(tfrecord_root: str) -> str:
-  path = os.path.join(tfrecord_root, "manifest.json") if tfrecord_root else ""
-  if not path or not os.path.exists(path):
-    return ""
-  with open(path, "rb") as f:
-    return hashlib.sha256(f.read()).hexdigest()[:16]
-
-
-def _write_json_atomic(path: str, obj: Any) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=2, sort_keys=True)
-  os.replace(tmp, path)
-
-
-def _default_train_iter_factory(cfg: config_lib.Config) -> Callable[[int], Iterator[Batch]]:
-  if not cfg.data.tfrecord_root:
-    raise ValueError("data.tfrecord_root is empty: train_and_evaluate needs the TFRecord root "
-                     "(the experiment runner sets it) or a train_iter_factory")
-  from bevodom_jax import input_pipeline
-
-  def factory(start_step: int) -> Iterator[Batch]:
-    return iter(input_pipeline.train_dataset(
-        cfg.data.tfrecord_root, cfg.data, global_batch=cfg.train.batch_size, seed=cfg.train.seed,
-        process_index=jax.process_index(), process_count=jax.process_count(),
-        start_step=start_step))
-
-  return factory
-
-
-def _scalars(metrics: dict[str, Any]) -> dict[str, float]:
-  return {k: float(np.asarray(v)) for k, v in metrics.items()}
-
-
-def train_and_evaluate(cfg: config_lib.Config, workdir: str, *,
-                       train_iter_factory: Callable[[int], Iterator[Batch]] | None = None,
-                       eval_fn: Callable[[TrainState, int], dict[str, Any]] | None = None,
-                       progress: bool = True) -> dict[str, Any]:
-  """Trains `cfg` in `workdir` (resuming from its newest good checkpoint) and evaluates.
-
-  Args:
-    cfg: the resolved config.
-    workdir: `<workdir>/{config.json, metrics.jsonl, tb/, checkpoints/<step>/...}`.
-    train_iter_factory: `factory(start_step) -> iterator` of this process's host batches
-      (`[train.batch_size / process_count, ...]` numpy dicts, DESIGN.md "Batch dict"), starting
-      at data position `start_step` (exact resume); default: `input_pipeline.train_dataset`.
-    eval_fn: `eval_fn(state, step) -> dict of scalars`, called every `train.eval_every` steps
-      and at the end.
-    progress: show the tqdm bar (process 0).
-  Returns:
-    summary: `final_step`, `start_step`, `restored_step`, `final_metrics`, `eval`,
-    `steps_per_s`, `compile_s`, `checkpoint_steps`, `workdir`.
-  Raises:
-    NonFiniteError: NaN/inf loss or gradients (with `train.halt_on_nonfinite`); the checkpoints
-      written before the bad step are kept, the bad state is never saved.
-    checkpoint_lib.CheckpointMismatchError: the workdir's checkpoint does not fit the model.
-  """
-  tc = cfg.train
-  distributed.initialize(cfg.mesh)
-  mesh = sharding_lib.make_mesh(cfg.mesh)
-  sharding_lib.check_global_batch(tc.batch_size, mesh)
-  if tc.log_every < 1:
-    raise ValueError(f"train.log_every: expected >= 1, got {tc.log_every}")
-  workdir = os.path.abspath(workdir)
-  is_main = jax.process_index() == 0
-  config_dict = config_lib.to_dict(cfg)
-  if is_main:
-    os.makedirs(workdir, exist_ok=True)
-    _write_json_atomic(os.path.join(workdir, "config.json"), config_dict)
-
-  writer = writer_lib.MetricWriter(workdir, enabled=is_main)
-  ckpt = checkpoint_lib.Checkpointer(os.path.join(workdir, "checkpoints"),
-                                     save_every=tc.checkpoint_every, keep=tc.keep_checkpoints)
-  manifest_hash = _manifest_hash(cfg.data.tfrecord_root)
-  init_rng, dropout_rng = init_rngs(tc.seed)
-
-  restored = ckpt.restore_latest(abstract_train_state(cfg, mesh), config_dict)
-  if restored is not None:
-    state, start_step = restored.state, restored.step
-    old_hash = restored.meta.get("data_manifest_hash", "")
-    if old_hash and manifest_hash and old_hash != manifest_hash:
-      logger.warning("resuming step %d on different data: manifest hash %s -> %s", start_step,
-                     old_hash, manifest_hash)
-    logger.info("restored checkpoint step %d from %s", start_step, ckpt.directory)
-  else:
-    state, start_step = create_train_state(cfg, mesh, init_rng), 0
-
-  step_fn = make_train_step(cfg, mesh)
-  rng = sharding_lib.put_replicated(dropout_rng, mesh)
-  factory = train_iter_factory or _default_train_iter_factory(cfg)
-
-  def meta(step: int) -> dict[str, Any]:
-    return {"data_manifest_hash": manifest_hash, "config_hash": config_lib.config_hash(cfg),
-            "data_position": {"start_step": step, "examples_seen": step * tc.batch_size},
-            "rng": {"seed": tc.seed, "dropout": "fold_in(split(key(seed))[1], step)"},
-            "process_count": jax.process_count(), "num_devices": mesh.size}
-
-  pending: list[tuple[int, dict[str, jax.Array]]] = []
-  last_metrics: dict[str, float] = {}
-  eval_results: dict[str, Any] = {}
-  compile_s = None
-  checkpoint_steps: list[int] = []
-  timer = {"t": time.perf_counter(), "step": start_step, "steps_per_s": None}
-
-  def flush(step: int, log: bool) -> None:
-    """Fetches the pending per-step metrics, checks them, and logs those of `step`."""
-    nonlocal last_metrics
-    if not pending:
-      return
-    fetched = jax.device_get([m for _, m in pending])
-    steps = [s for s, _ in pending]
-    pending.clear()
-    for s, m in zip(steps, fetched):
-      if not bool(m["finite"]) and tc.halt_on_nonfinite:
-        good = ckpt.latest_step()
-        raise NonFiniteError(
-            f"non-finite training at step {s}: loss={float(m['loss'])}, "
-            f"grad_norm={float(m['grad_norm'])} (lr={float(m['lr']):.3g}); stopped without "
-            f"saving it; last good checkpoint: "
-            f"{'none' if good is None else os.path.join(ckpt.directory, str(good))}")
-    last_metrics = {k: v for k, v in _scalars(fetched[-1]).items()}
-    last_metrics["finite"] = bool(fetched[-1]["finite"])
-    if log:
-      now = time.perf_counter()
-      done = step - timer["step"]
-      steps_per_s = done / max(now - timer["t"], 1e-9)
-      timer.update(t=now, step=step, steps_per_s=steps_per_s)
-      scalars = {f"train/{k}": v for k, v in last_metrics.items() if k != "finite"}
-      scalars.update({"train/steps_per_s": steps_per_s,
-                      "train/examples_per_s": steps_per_s * tc.batch_size})
-      if compile_s is not None and not writer.logged_compile:
-        scalars["train/compile_s"] = compile_s
-        writer.logged_compile = True
-      writer.write(step, scalars)
-      writer.progress_postfix(loss=last_metrics["loss"], steps_per_s=steps_per_s)
-
-  def run_eval(step: int) -> None:
-    nonlocal eval_results
-    if eval_fn is None:
-      return
-    with jax.transfer_guard("allow"):
-      result = eval_fn(state, step)
-    eval_results = dict(result or {})
-    numeric = {f"eval/{k}": float(v) for k, v in eval_results.items()
-               if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)}
-    if numeric:
-      writer.write(step, numeric)
-
-  writer.start_progress(total=tc.steps, initial=start_step, enabled=progress)
-  train_iter = factory(start_step) if start_step < tc.steps else None
-  try:
-    for step in range(start_step + 1, tc.steps + 1):
-      with jax.transfer_guard("disallow"):
-        try:
-          host_batch = select_batch(next(train_iter), TRAIN_KEYS)
-        except StopIteration:
-          raise RuntimeError(f"the training data ended at data position {step - 1} (step {step} "
-                             f"of train.steps={tc.steps}); the iterator must repeat") from None
-        batch = sharding_lib.host_to_global(host_batch, mesh, tc.batch_size)
-        if compile_s is None:
-          t0 = time.perf_counter()
-          compiled = step_fn.lower(state, batch, rng).compile()
-          compile_s = time.perf_counter() - t0
-          timer["t"] += compile_s  # steps/s excludes compilation
-        state, metrics = compiled(state, batch, rng)
-        pending.append((step, metrics))
-      writer.progress_update(1)
-      save_now = ckpt.should_save(step) or step == tc.steps
-      if step % tc.log_every == 0 or save_now:
-        flush(step, log=step % tc.log_every == 0 or step == tc.steps)
-      if save_now:
-        if ckpt.save(step, state, config_dict, meta(step), force=step == tc.steps):
-          checkpoint_steps.append(step)
-      if tc.eval_every > 0 and step % tc.eval_every == 0 and step != tc.steps:
-        run_eval(step)
-    final_step = max(start_step, tc.steps)
-    run_eval(final_step)
-  finally:
-    writer.close()
-    ckpt.close()  # waits for the async saves
-  return {
-      "workdir": workdir,
-      "start_step": start_step,
-      "restored_step": None if restored is None else restored.step,
-      "skipped_damaged_checkpoints": [] if restored is None else restored.skipped,
-      "final_step": final_step,
-      "final_metrics": last_metrics,
-      "eval": eval_results,
-      "steps_per_s": timer["steps_per_s"],
-      "compile_s": compile_s,
-      "checkpoint_steps": checkpoint_steps,
-      "num_devices": mesh.size,
-      "process_count": jax.process_count(),
-  }

@@ -14,6 +14,9 @@ import sys
 import time
 from typing import Any
 
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
+
 
 class MetricWriter:
   """Appends `{"step": s, "time": t, <name>: value, ...}` lines to `<workdir>/metrics.jsonl`."""
@@ -32,8 +35,6 @@ class MetricWriter:
     # Line-buffered append: each record reaches the file whole, and a resumed run continues it.
     self._file = open(self.path, "a", buffering=1)
     if tensorboard:
-      from tensorboardX import SummaryWriter
-
       self._tb = SummaryWriter(os.path.join(workdir, "tb"))
 
   def write(self, step: int, scalars: dict[str, Any]) -> None:
@@ -59,8 +60,6 @@ class MetricWriter:
   def start_progress(self, total: int, initial: int = 0, *, enabled: bool = True) -> None:
     if not (self.enabled and enabled):
       return
-    from tqdm import tqdm
-
     self._bar = tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True,
                      file=sys.stderr, mininterval=1.0, smoothing=0.1)
 
