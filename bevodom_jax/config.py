@@ -36,6 +36,11 @@ class DataConfig:
   synthetic_style: str = "default"
   # Network input size (H, W); images are resized to it and K follows (docs/reference.md §1.1).
   image_hw: tuple[int, int] = (384, 1216)
+  # Rows of the recorded frame kept before resizing to image_hw, as fractions of its height
+  # [top, bottom); K follows (cy shifts by the rows cut). (0, 1): the whole frame (paper). A level
+  # camera sees the road below the horizon row cy, so a band from just above it gives the BEV
+  # more feature rows on the ground for the same pixels (DESIGN.md, "Learning on CPU").
+  image_rows: tuple[float, float] = (0.0, 1.0)
   # Training pairs: (i, j) with GT ego distance in [min, max] metres.
   pair_min_dist_m: float = 0.0
   pair_max_dist_m: float = 3.0
@@ -155,12 +160,14 @@ class DecoderConfig:
   input_softmax_temperature: float = 0.0
   # How the pose is read out of the correlation volume: "mlp" (the convs + MLP above, paper) or
   # "flow_fit" (no parameters: soft-argmax shift per cell, then a weighted rigid fit over the
-  # crop's cells, models/flow_fit.py; DESIGN.md "Pose from the flow").
+  # crop's cells, models/flow_fit.py; DESIGN.md "Learning on CPU").
   readout: str = "mlp"
   # Soft-argmax temperature of "flow_fit"; keep it equal to loss.flow_temperature, so that the
   # fit reads the expectation of the distribution the flow loss trains.
   flow_fit_temperature: float = 0.1
   flow_fit_robust_iters: int = 2  # Cauchy re-weightings (scale: one cell) after the first fit
+  # > 0: soft-argmax only over the shifts within this many cells of each cell's best shift.
+  flow_fit_local: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,6 +211,9 @@ class TrainConfig:
   lr_decay_steps: int = 1000
   warmup_steps: int = 0
   grad_clip_norm: float = 0.0  # 0: off
+  # > 0: keep an exponential moving average of the params (decay per step, warmed up as
+  # min(decay, (1 + step) / (10 + step))); evaluation, prediction and export use it. 0: off.
+  ema_decay: float = 0.0
   seed: int = 0
   checkpoint_every: int = 1000
   keep_checkpoints: int = 3

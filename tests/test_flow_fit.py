@@ -21,23 +21,25 @@ LSS = dataclasses.replace(config_lib.LSSConfig(), crop_x0=64, crop_y0=32, crop_s
 R = 3
 
 
-def _fit(corr, valid, robust_iters=2, lss_cfg=LSS):
+def _fit(corr, valid, robust_iters=2, lss_cfg=LSS, local=0):
   fn = jax.jit(functools.partial(flow_fit.flow_fit_pose, lss_cfg=lss_cfg, max_shift=R,
-                                 temperature=0.1, robust_iters=robust_iters))
+                                 temperature=0.1, robust_iters=robust_iters, local=local))
   out = fn(corr, valid)
   return np.concatenate([np.asarray(out["xy"]), np.asarray(out["cossin"])], -1)
 
 
-@pytest.mark.parametrize("robust_iters", [0, 2])
-def test_flow_fit_matches_svd_twin_under_jit(robust_iters):
+@pytest.mark.parametrize("robust_iters,local", [(0, 0), (2, 0), (2, 1)])
+def test_flow_fit_matches_svd_twin_under_jit(robust_iters, local):
   rng = np.random.default_rng(0)
   corr = rng.normal(size=(3, 12, 20, (2 * R + 1) ** 2)).astype(np.float32) * 0.3
-  valid = (rng.uniform(size=corr.shape) > 0.2).astype(np.float32)
+  valid = np.ones(corr.shape, np.float32)
+  holes = rng.uniform(size=corr.shape[:3]) < 0.3  # cells with some invalid shift: no weight
+  valid[holes, 5] = 0.0
   valid[1, :4] = 0.0  # a block of empty cells
-  got = _fit(jnp.asarray(corr), jnp.asarray(valid), robust_iters)
+  got = _fit(jnp.asarray(corr), jnp.asarray(valid), robust_iters, local=local)
   px, py = (np.asarray(a) for a in lss.crop_cell_centres(LSS))
   want = ref_losses.flow_fit_pose(corr, valid, np.stack([px, py], -1), LSS.cell_m, R, 0.1,
-                                  robust_iters)
+                                  robust_iters, local)
   np.testing.assert_allclose(got, want, atol=2e-4)
 
 
@@ -47,11 +49,24 @@ def _corr_of_motion(rel):
   return jnp.log(target + 1e-6) * 0.1
 
 
-def test_flow_fit_recovers_motion_inside_the_window():
+@pytest.mark.parametrize("local", [0, 1])
+def test_flow_fit_recovers_motion_inside_the_window(local):
   rel = np.array([[1.3, 0.1, 0.02], [0.0, 0.0, 0.0], [-0.7, 0.4, -0.04]])
-  got = _fit(_corr_of_motion(rel), None)
+  got = _fit(_corr_of_motion(rel), None, local=local)
   np.testing.assert_allclose(got[:, :2], rel[:, :2], atol=2e-3)
   np.testing.assert_allclose(np.arctan2(got[:, 3], got[:, 2]), rel[:, 2], atol=2e-4)
+
+
+def test_local_soft_argmax_is_not_pulled_to_the_centre():
+  # A broad distribution peaked at shift (-2, 0) plus a flat floor: the global soft-argmax is
+  # pulled toward (0, 0), the local one (3 x 3 around the peak) stays near -2.
+  shifts = [(dx, dy) for dx in range(-R, R + 1) for dy in range(-R, R + 1)]
+  logits = np.array([-0.5 * ((dx + 2) ** 2 + dy ** 2) for dx, dy in shifts], np.float32)
+  corr = jnp.asarray(np.tile(0.1 * np.maximum(logits, -3.0), (1, 12, 20, 1)))
+  glob, _ = flow_fit.expected_flow(corr, None, R, 0.1)
+  loc, _ = flow_fit.expected_flow(corr, None, R, 0.1, local=1)
+  assert float(glob[0, 0, 0, 0]) > -1.8
+  assert abs(float(loc[0, 0, 0, 0]) + 2.0) < 0.05
 
 
 def test_robust_reweighting_ignores_a_patch_of_wrong_flow():

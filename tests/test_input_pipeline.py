@@ -315,3 +315,27 @@ def test_global_batch_on_the_device_mesh(dataset):
   g = sharding_lib.host_to_global(b, mesh)
   assert g["images"].shape == (8, 2, *HW, 3) and g["images"].sharding == sharding
   np.testing.assert_array_equal(np.asarray(g["frame_ids"]), b["frame_ids"])
+
+
+def test_image_rows_keep_a_band_and_shift_k(dataset):
+  root, out, truth = dataset
+  data = dataclasses.replace(DATA, image_rows=(0.25, 1.0))
+  b = next(ip.train_dataset(out, data, global_batch=4, seed=2))
+  top = 12  # round(0.25 * 48)
+  for k in range(4):
+    seq = _seq_name(b["seq_id"][k])
+    i = b["frame_ids"][k, 0]
+    band = _source_rgb(root, seq, i)[top:]
+    ref = cv2.resize(band, HW[::-1], interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    assert np.abs(_to_uint8_scale(b["images"][k, 0]) - ref).max() <= 1.0 + 1e-3
+    K0 = truth[seq]["K"]
+    sx, sy = HW[1] / SIZE[0], HW[0] / (SIZE[1] - top)
+    K = [[K0[0, 0] * sx, 0, (K0[0, 2] + 0.5) * sx - 0.5],
+         [0, K0[1, 1] * sy, (K0[1, 2] - top + 0.5) * sy - 0.5], [0, 0, 1]]
+    np.testing.assert_allclose(b["K"][k], K, rtol=1e-6, atol=1e-4)
+
+
+def test_image_rows_out_of_range_is_named(dataset):
+  with pytest.raises(ValueError, match="data.image_rows"):
+    ip.train_dataset(dataset[1], dataclasses.replace(DATA, image_rows=(0.6, 0.4)),
+                     global_batch=2, seed=0)

@@ -296,3 +296,38 @@ def test_export_dtypes_and_damage(tmp_path):
     f.write(b"\x00\x00\x80\x7f")
   with pytest.raises(ValueError, match="sha256 mismatch for 'params/w'"):
     export.load_params(path)
+
+
+def test_ema_params_follow_the_closed_form_and_serve_inference(mesh8):
+  """train.ema_decay: ema_0 = params_0, ema_{t+1} = d_t ema_t + (1 - d_t) params_{t+1} with
+  d_t = min(decay, (1 + t) / (10 + t)); eval_step and export read the average."""
+  cfg = lib.test_config("train.ema_decay=0.5")
+  state0 = lib.host_tree(train_lib.create_train_state(cfg, mesh8,
+                                                      train_lib.init_rngs(cfg.train.seed)[0]))
+  lib.assert_trees_equal(state0.ema_params, state0.params, "ema at init")
+  state1, _ = _step(cfg, mesh8, state0, lib.synthetic_batch(cfg, 0))
+  state2, _ = _step(cfg, mesh8, state1, lib.synthetic_batch(cfg, 1))
+  want = state0.params
+  for t, params in enumerate((state1.params, state2.params)):
+    d = min(0.5, (1 + t) / (10 + t))
+    want = jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * p, want, params)
+  for got, ref in zip(jax.tree.leaves(state2.ema_params), jax.tree.leaves(want)):
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7)
+  assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state2.ema_params),
+                                                      jax.tree.leaves(state2.params)))
+  batch = dict(lib.synthetic_batch(cfg, 2), mask=np.ones(cfg.train.batch_size, bool))
+  rep = sharding.replicated(mesh8)
+  eval_step = train_lib.make_eval_step(cfg, mesh8)
+  glob = sharding.host_to_global(batch, mesh8, cfg.train.batch_size)
+  pose_ema, _ = eval_step(jax.device_put(state2, rep), glob)
+  swapped = state2.replace(params=state2.ema_params, ema_params={})
+  pose_ref, _ = eval_step(jax.device_put(swapped, rep), glob)
+  np.testing.assert_array_equal(np.asarray(pose_ema["xy"]), np.asarray(pose_ref["xy"]))
+  off = state2.replace(ema_params={})
+  pose_raw, _ = eval_step(jax.device_put(off, rep), glob)
+  assert not np.array_equal(np.asarray(pose_raw["xy"]), np.asarray(pose_ema["xy"]))
+
+
+def test_ema_decay_out_of_range_is_named():
+  with pytest.raises(ValueError, match="train.ema_decay"):
+    train_lib.make_optimizer(lib.test_config("train.ema_decay=1.0").train)

@@ -259,10 +259,16 @@ def _float64(tf, raw, shape):
   return tf.reshape(tf.io.decode_raw(raw, tf.float64, little_endian=True), shape)
 
 
-def _decode_fn(tf, image_hw: tuple[int, int]) -> Callable:
-  """serialized Example -> frame dict at `image_hw` (uint8 image; K resized, pixel centres)."""
+def _decode_fn(tf, image_hw: tuple[int, int],
+               image_rows: tuple[float, float] = (0.0, 1.0)) -> Callable:
+  """serialized Example -> frame dict at `image_hw` (uint8 image; K resized, pixel centres), from
+  the rows [top, bottom) x height of the recorded frame (`data.image_rows`)."""
   desc = _feature_description(tf)
   h, w = image_hw
+  top_frac, bottom_frac = (float(v) for v in image_rows)
+  if not 0.0 <= top_frac < bottom_frac <= 1.0:
+    raise ValueError(f"data.image_rows: expected 0 <= top < bottom <= 1, got {image_rows}")
+  whole = top_frac == 0.0 and bottom_frac == 1.0
 
   def decode(serialized):
     ex = tf.io.parse_single_example(serialized, desc)
@@ -275,6 +281,14 @@ def _decode_fn(tf, image_hw: tuple[int, int]) -> Callable:
       out = tf.image.resize(img, (h, w), method="bilinear", antialias=False)
       return tf.cast(tf.clip_by_value(tf.round(out), 0.0, 255.0), tf.uint8)
 
+    K0 = tf.cast(tf.reshape(ex["camera/K"], (3, 3)), tf.float64)
+    if not whole:  # keep rows [top, bottom): v -> v - top
+      top = tf.cast(tf.round(top_frac * tf.cast(h0, tf.float64)), tf.int64)
+      bottom = tf.cast(tf.round(bottom_frac * tf.cast(h0, tf.float64)), tf.int64)
+      img = img[top:bottom]
+      h0 = bottom - top
+      K0 = K0 - tf.cast(top, tf.float64) * tf.constant([[0, 0, 0], [0, 0, 1.0], [0, 0, 0]],
+                                                        tf.float64)
     same = tf.logical_and(tf.equal(h0, h), tf.equal(w0, w))
     img = tf.cond(same, lambda: tf.ensure_shape(img, (h, w, 3)), resize)
     # u' = (u + 0.5) s - 0.5: K' = S @ K with S = [[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2]].
@@ -283,7 +297,7 @@ def _decode_fn(tf, image_hw: tuple[int, int]) -> Callable:
     scale = tf.stack([tf.stack([sx, 0.0 * sx, 0.5 * sx - 0.5]),
                       tf.stack([0.0 * sy, sy, 0.5 * sy - 0.5]),
                       tf.constant([0.0, 0.0, 1.0], tf.float64)])
-    K = tf.cast(scale @ tf.cast(tf.reshape(ex["camera/K"], (3, 3)), tf.float64), tf.float32)
+    K = tf.cast(scale @ K0, tf.float32)
     return {
         "image": img,
         "K": K,
@@ -406,7 +420,7 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
 
   sig = {"files": tf.TensorSpec([None], tf.string), "pad": tf.TensorSpec([], tf.int64),
          "pairs": tf.TensorSpec([None, 2], tf.int32)}
-  decode = _decode_fn(tf, tuple(data_cfg.image_hw))
+  decode = _decode_fn(tf, tuple(data_cfg.image_hw), tuple(data_cfg.image_rows))
   empty = _empty_frame(tf, tuple(data_cfg.image_hw))
 
   def records(g):  # the group's frames in order, then empty records up to `group_frames`
@@ -520,7 +534,7 @@ def eval_dataset(tfrecord_root: str, data_cfg: DataConfig, sequence: str, *, bat
   def make() -> Iterator[dict[str, np.ndarray]]:
     tf = import_tf(data_cfg.num_parallel_calls)
     index_desc = {"frame/index": tf.io.FixedLenFeature([1], tf.int64)}
-    decode = _decode_fn(tf, tuple(data_cfg.image_hw))
+    decode = _decode_fn(tf, tuple(data_cfg.image_hw), tuple(data_cfg.image_rows))
     make_pair = _pair_fn(tf)
     pair01 = tf.constant([0, 1], tf.int32)
 

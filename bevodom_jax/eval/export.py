@@ -54,7 +54,7 @@ def _unflatten(flat: dict[str, np.ndarray]) -> dict[str, Any]:
 
 def _variables_of(state: Any) -> dict[str, Any]:
   if hasattr(state, "params"):
-    variables = {"params": state.params}
+    variables = {"params": state.inference_params}
     if getattr(state, "batch_stats", None):
       variables["batch_stats"] = state.batch_stats
     return variables

@@ -274,7 +274,8 @@ class BEVOdom(nn.Module):
     if dec.readout == "flow_fit":
       return flow_fit.flow_fit_pose(corr, corr_valid, self.cfg.lss, self.cfg.correlation.max_shift,
                                     temperature=dec.flow_fit_temperature,
-                                    robust_iters=dec.flow_fit_robust_iters)
+                                    robust_iters=dec.flow_fit_robust_iters,
+                                    local=dec.flow_fit_local)
     return self.decoder(corr, train=train)
 
   def __call__(self, images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,

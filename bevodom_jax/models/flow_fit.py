@@ -1,15 +1,14 @@
 """Pose read-out by a weighted rigid fit of the correlation's per-cell flow (not in BEV-ODOM v1).
 
-    corr [B, X, Y, K] --softmax(corr / T) over the valid shifts--> expected shift per cell (cells)
+    corr [B, X, Y, K] --softmax(corr / T)--> expected shift per cell (cells), weight per cell
     crop cell centres p (ego t) + shift -> q (where p's content sits in ego t+1)
     weighted 2-D Procrustes of q ~ R^T (p - t) (+ robust re-weighting) -> (x, y, yaw) T_{t+1<-t}
 
-Why (DESIGN.md, "Pose from the flow"): with the dense flow loss the correlation learns the
-per-cell shift within a few hundred CPU steps, while the MLP decoder of the paper needs far more
-steps to read a metric motion out of the 49-channel volume. Every cell in the ground plane moves
-by the same rigid motion, so a least-squares fit over thousands of cells reads it out with no
-parameters to learn; the L1 pose loss still trains the encoder through it. The MLP decoder
-(`decoder.readout="mlp"`) stays the paper's default.
+Every cell on the ground moves by the same rigid motion, so once the flow loss has taught the
+correlation the per-cell shift, a least-squares fit over the cells reads the motion out with no
+parameters to learn; the L1 pose loss still trains the encoder through it (BEV-DWPVO reads its
+pose by a weighted Procrustes too, docs/reference.md §5.4). What it measured against the
+paper's MLP decoder (`decoder.readout="mlp"`, the default): DESIGN.md, "Learning on CPU".
 """
 
 from __future__ import annotations
@@ -25,34 +24,43 @@ NORM_EPS = 1e-12
 
 
 def expected_flow(corr: jax.Array, corr_valid: jax.Array | None, max_shift: int,
-                  temperature: float) -> tuple[jax.Array, jax.Array]:
-  """Soft-argmax shift of each cell over the shifts whose two cells both hold features.
+                  temperature: float, local: int = 0) -> tuple[jax.Array, jax.Array]:
+  """Soft-argmax shift of each cell, and the weight of the cell in the fit.
 
   Args:
     corr: f32[B, X, Y, K], K = (2r + 1)^2, channel (dx + r) (2r + 1) + (dy + r).
     corr_valid: f32[B, X, Y, K] 1 where both cells of the shift pooled frustum points; None: all.
+    local: > 0: soft-argmax only over the shifts within `local` cells of the most likely one.
   Returns:
-    (flow f32[B, X, Y, 2] expected (dx, dy) in cells, weight f32[B, X, Y]): weight = peak
-    probability x the fraction of valid shifts (0 for a cell with none).
+    (flow f32[B, X, Y, 2] expected (dx, dy) in cells, weight f32[B, X, Y]): weight = the
+    probability of the peak (with `local`: of the shifts around it) for cells whose every shift
+    is valid, else 0 (a partly valid window clips the distribution and biases the soft-argmax
+    toward its valid side: measured, DESIGN.md "Learning on CPU").
   """
   r = max_shift
   if corr.shape[-1] != (2 * r + 1) ** 2:
     raise ValueError(f"flow_fit: corr has {corr.shape[-1]} channels, expected (2r + 1)^2 = "
                      f"{(2 * r + 1) ** 2} for r = {r}")
   logits = corr.astype(jnp.float32) / temperature
-  if corr_valid is None:
-    valid = jnp.ones_like(logits)
-  else:
-    valid = corr_valid.astype(jnp.float32)
-  # Invalid shifts get no mass; a cell with no valid shift gets a uniform (ignored) distribution.
-  logits = jnp.where(valid > 0, logits, -1e9)
   probs = jax.nn.softmax(logits, axis=-1)
   shifts = jnp.arange(-r, r + 1, dtype=jnp.float32)
   kx = jnp.repeat(shifts, 2 * r + 1)  # channel -> dx
   ky = jnp.tile(shifts, 2 * r + 1)  # channel -> dy
+  if local > 0:
+    # Soft-argmax over the (2 local + 1)^2 shifts around the most likely one: a broad
+    # distribution no longer pulls the estimate to the window's centre.
+    best = jnp.argmax(probs, axis=-1)
+    near = ((jnp.abs(kx - kx[best][..., None]) <= local)
+            & (jnp.abs(ky - ky[best][..., None]) <= local))
+    mass = jnp.sum(jnp.where(near, probs, 0.0), axis=-1)
+    probs = jax.nn.softmax(jnp.where(near, logits, -1e9), axis=-1)
+    confidence = mass
+  else:
+    confidence = jnp.max(probs, axis=-1)
   flow = jnp.stack([jnp.sum(probs * kx, -1), jnp.sum(probs * ky, -1)], axis=-1)
-  weight = jnp.max(probs, axis=-1) * jnp.mean(valid, axis=-1)
-  return flow, weight
+  if corr_valid is not None:
+    confidence = confidence * jnp.all(corr_valid > 0, axis=-1).astype(jnp.float32)
+  return flow, confidence
 
 
 def fit_planar_motion(p: jax.Array, q: jax.Array, weight: jax.Array) -> jax.Array:
@@ -93,7 +101,7 @@ def residual_reweight(p: jax.Array, q: jax.Array, weight: jax.Array, motion: jax
 
 
 def flow_fit_pose(corr: jax.Array, corr_valid: jax.Array | None, lss_cfg, max_shift: int, *,
-                  temperature: float, robust_iters: int) -> dict:
+                  temperature: float, robust_iters: int, local: int = 0) -> dict:
   """corr f32[B, X, Y, K] (+ corr_valid) -> {"xy": f32[B, 2], "cossin": f32[B, 2]} T_{t+1<-t}.
 
   `robust_iters` Cauchy re-weightings (scale: one cell) follow the first fit; gradients flow
@@ -102,7 +110,7 @@ def flow_fit_pose(corr: jax.Array, corr_valid: jax.Array | None, lss_cfg, max_sh
   if corr.shape[1:3] != tuple(lss_cfg.crop_shape):
     raise ValueError(f"flow_fit: corr cells {corr.shape[1:3]} != crop_shape {lss_cfg.crop_shape}")
   batch = corr.shape[0]
-  flow, weight = expected_flow(corr, corr_valid, max_shift, temperature)
+  flow, weight = expected_flow(corr, corr_valid, max_shift, temperature, local)
   px, py = lss.crop_cell_centres(lss_cfg)  # [X, Y]
   p = jnp.broadcast_to(jnp.stack([px, py], -1).reshape(1, -1, 2), (batch, px.size, 2))
   q = p + flow.reshape(batch, -1, 2) * lss_cfg.cell_m

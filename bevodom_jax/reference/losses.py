@@ -118,7 +118,7 @@ def correlation_flow_loss(corr, corr_valid, flow, max_shift, temperature, epe_we
 
 
 def flow_fit_pose(corr, corr_valid, centres_xy, cell_m: float, max_shift: int,
-                  temperature: float, robust_iters: int):
+                  temperature: float, robust_iters: int, local: int = 0):
   """Twin of `models.flow_fit.flow_fit_pose`, one example and one cell at a time; the rigid fit
   by the SVD form (Kabsch) instead of the closed 2-D angle.
 
@@ -135,18 +135,27 @@ def flow_fit_pose(corr, corr_valid, centres_xy, cell_m: float, max_shift: int,
     ps, qs, ws = [], [], []
     for i in range(num_x):
       for j in range(num_y):
-        ok = [k for k in range(len(shifts)) if valid[b, i, j, k] > 0]
-        if not ok:
-          continue  # weight 0
-        top = max(corr[b, i, j, k] / temperature for k in ok)
-        e = {k: math.exp(corr[b, i, j, k] / temperature - top) for k in ok}
-        z = sum(e.values())
-        fx = sum(e[k] / z * shifts[k][0] for k in ok)
-        fy = sum(e[k] / z * shifts[k][1] for k in ok)
+        if any(valid[b, i, j, k] <= 0 for k in range(len(shifts))):
+          continue  # weight 0: only cells whose every shift is valid
+        top = max(corr[b, i, j, k] / temperature for k in range(len(shifts)))
+        e = [math.exp(corr[b, i, j, k] / temperature - top) for k in range(len(shifts))]
+        z = sum(e)
+        if local > 0:
+          best = max(range(len(shifts)), key=lambda k: e[k])
+          near = [k for k in range(len(shifts))
+                  if abs(shifts[k][0] - shifts[best][0]) <= local
+                  and abs(shifts[k][1] - shifts[best][1]) <= local]
+          confidence = sum(e[k] for k in near) / z
+        else:
+          near = list(range(len(shifts)))
+          confidence = max(e) / z
+        zn = sum(e[k] for k in near)
+        fx = sum(e[k] / zn * shifts[k][0] for k in near)
+        fy = sum(e[k] / zn * shifts[k][1] for k in near)
         p = np.array(centres_xy[i, j], np.float64)
         ps.append(p)
         qs.append(p + cell_m * np.array([fx, fy]))
-        ws.append(max(e.values()) / z * len(ok) / len(shifts))
+        ws.append(confidence)
     ps, qs, ws = np.array(ps), np.array(qs), np.array(ws)
     weights = ws.copy()
     for it in range(robust_iters + 1):

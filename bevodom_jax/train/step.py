@@ -50,6 +50,12 @@ class TrainState:
   params: Any
   batch_stats: Any
   opt_state: Any
+  # The moving average of `params` (`train.ema_decay` > 0), else {}; what inference uses.
+  ema_params: Any = flax.struct.field(default_factory=dict)
+
+  @property
+  def inference_params(self) -> Any:
+    return self.ema_params if self.ema_params else self.params
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,6 +96,8 @@ def make_optimizer(train_cfg: config_lib.TrainConfig) -> optax.GradientTransform
   AdamW; applied to every parameter as torch does. Clipping (on the raw gradients, as
   `clip_grad_norm_` before `optimizer.step()`) only when `grad_clip_norm > 0`.
   """
+  if not 0.0 <= train_cfg.ema_decay < 1.0:  # checked here: every state and step builds this
+    raise ValueError(f"train.ema_decay: expected in [0, 1), got {train_cfg.ema_decay}")
   parts = []
   if train_cfg.grad_clip_norm > 0:
     parts.append(optax.clip_by_global_norm(train_cfg.grad_clip_norm))
@@ -98,10 +106,10 @@ def make_optimizer(train_cfg: config_lib.TrainConfig) -> optax.GradientTransform
   return optax.chain(*parts)
 
 
-# The TrainConfig fields `make_optimizer` reads; the others (steps, logging, ...) are dropped from
+# The TrainConfig fields `make_optimizer` and the state update (ema_decay) read; the others (steps, logging, ...) are dropped from
 # the compile-cache keys so that runs differing only there share one compiled step.
 _OPTIMIZER_FIELDS = ("learning_rate", "weight_decay", "lr_decay", "lr_decay_steps", "warmup_steps",
-                     "grad_clip_norm")
+                     "grad_clip_norm", "ema_decay")
 
 
 def _optimizer_cfg(train_cfg: config_lib.TrainConfig) -> config_lib.TrainConfig:
@@ -143,8 +151,10 @@ def _init_fn(model_cfg: config_lib.ModelConfig, optimizer_cfg: config_lib.TrainC
     variables = model.init({"params": params_rng, "dropout": dropout_rng},
                            *dummy_inputs(data_cfg), train=False)
     params = variables["params"]
+    ema = jax.tree.map(jnp.copy, params) if optimizer_cfg.ema_decay > 0 else {}
     return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params))
+                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params),
+                      ema_params=ema)
 
   return init
 
@@ -189,7 +199,8 @@ def create_train_state(cfg: config_lib.Config, mesh: Mesh, rng: jax.Array) -> Tr
 
 
 def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, loss_cfg,
-               schedule, axis_name: str | None = None) -> tuple[TrainState, dict[str, jax.Array]]:
+               schedule, axis_name: str | None = None,
+               ema_decay: float = 0.0) -> tuple[TrainState, dict[str, jax.Array]]:
   """One optimiser update on `batch` (global under jit, device-local under shard_map).
 
   Args:
@@ -198,6 +209,7 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
       `rel_3dof f32[B, 3]` (other keys ignored; training batches have no padding).
     rng: the dropout base key; the step (and under shard_map the device index) is folded in.
     axis_name: None under jit; the mesh axis under shard_map (explicit pmean of grads/metrics).
+    ema_decay: `train.ema_decay`; the average is kept only when the state holds one.
   Returns:
     (new state, metrics): scalar global-batch means: `loss` and every loss term, `grad_norm`,
     `param_norm`, `lr` (the rate this update used), `finite` (loss and gradients finite).
@@ -240,8 +252,13 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
   metrics.update(
       grad_norm=grad_norm, param_norm=optax.tree.norm(new_params), lr=schedule(state.step),
       finite=jnp.isfinite(terms["loss"]) & jnp.isfinite(grad_norm))
+  new_ema = state.ema_params
+  if state.ema_params:
+    decay = jnp.minimum(ema_decay, (1.0 + state.step) / (10.0 + state.step))
+    new_ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params,
+                           new_params)
   new_state = TrainState(step=state.step + 1, params=new_params, batch_stats=new_batch_stats,
-                         opt_state=new_opt_state)
+                         opt_state=new_opt_state, ema_params=new_ema)
   return new_state, metrics
 
 
@@ -255,7 +272,7 @@ def eval_step(state: TrainState, batch: Batch, *, model, loss_cfg,
     (pose {"xy": f32[B, 2], "cossin": f32[B, 2]} for the rows of `batch` (sharded like it),
     metrics: the loss terms as masked means over the GLOBAL batch, and `count` (real rows)).
   """
-  variables = {"params": state.params, "batch_stats": state.batch_stats}
+  variables = {"params": state.inference_params, "batch_stats": state.batch_stats}
   pose, _ = model.apply(variables, batch["images"], batch["K"], batch["cam_to_ego"], train=False)
   pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
   mask = batch.get("mask")
@@ -286,11 +303,11 @@ def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str):
   rep, dat = sharding_lib.replicated(mesh), sharding_lib.data_sharded(mesh)
   if form == "jit":
     body = functools.partial(train_step, model=build_model(model_cfg), tx=tx, loss_cfg=loss_cfg,
-                             schedule=schedule)
+                             schedule=schedule, ema_decay=train_cfg.ema_decay)
   elif form == "shard_map":
     inner = functools.partial(train_step, model=build_model(model_cfg, sharding_lib.DATA_AXIS),
                               tx=tx, loss_cfg=loss_cfg, schedule=schedule,
-                              axis_name=sharding_lib.DATA_AXIS)
+                              axis_name=sharding_lib.DATA_AXIS, ema_decay=train_cfg.ema_decay)
     body = jax.shard_map(inner, mesh=mesh, in_specs=(P(), P(sharding_lib.DATA_AXIS), P()),
                          out_specs=(P(), P()))
   else:
