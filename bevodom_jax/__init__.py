@@ -14,13 +14,15 @@ Image -> trajectory, one file per step (each folder is one stage; read them in t
   loss                                bevodom_jax/train/losses.py
   train step, training loop           bevodom_jax/train/step.py, bevodom_jax/train/loop.py
   state -> per-pair poses             bevodom_jax/eval/inference.py
+  a model on a stream of frames       bevodom_jax/eval/predict.py (`python -m experiments.predict`)
   pairs -> trajectory (chaining)      bevodom_jax/poses.py (`chain_relative`)
   trajectory -> metrics, report       bevodom_jax/eval/metrics.py, bevodom_jax/eval/evaluation.py
 
 Shared by every stage: `config` (the config schema), `poses` (rig, yaw, SE(2)/SE(3), relative
 motion), `geometry`, `io_utils` (atomic writes). `bevodom_jax/reference/` holds the NumPy twins the
 tests compare against; `bevodom_jax/bench/` the benchmark. Entry points: `python -m
-experiments.kitti` (end to end), `python -m experiments.benchmark`, `python -m data_prep.kitti`.
+experiments.kitti` (end to end), `python -m experiments.predict` (a trained model on frames),
+`python -m experiments.benchmark`, `python -m data_prep.kitti`.
 
 Importing this package never imports TensorFlow; `bevodom_jax.data.input_pipeline` does, lazily.
 """

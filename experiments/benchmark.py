@@ -10,10 +10,11 @@ timed with `block_until_ready`: median and p90, `cost_analysis()` FLOPs and byte
 Sections (`--only`, default all): limits (fp32 GEMM FLOP/s, copy bandwidth), kernels (lift-splat
 splats and correlation forms, parity-checked before timing, at the `--kernel-config` shapes),
 stages (the model's own: image encoder + depth distribution, lift-splat + BEV conv, correlation,
-decoder), inference (frames/s), train (pairs/s), scaling (train step vs `--batch` values and vs
-1, 2, 4, .. `--devices`), memory (`--memory-config` train step at `--memory-batch`, shape-only
-compile), allocators (Linux CPU: the train step in subprocesses with the default allocator and
-with tcmalloc preloaded).
+decoder), inference (frames/s), predict (`experiments.predict`'s per-frame path on synthetic
+KITTI-size PNGs: frames/s end to end incl. decode, and model only), train (pairs/s), scaling
+(train step vs `--batch` values and vs 1, 2, 4, .. `--devices`), memory (`--memory-config` train
+step at `--memory-batch`, shape-only compile), allocators (Linux CPU: the train step in
+subprocesses with the default allocator and with tcmalloc preloaded).
 
 `--devices N` sets `--xla_force_host_platform_device_count=N` before JAX starts (on CPU the
 devices are simulated: the scaling shows the overhead only). The default run takes ~10 minutes
@@ -37,7 +38,7 @@ import tempfile
 from bevodom_jax import io_utils
 from experiments.configs import kitti as presets
 
-_SECTIONS = ("limits", "kernels", "stages", "inference", "train", "scaling", "memory",
+_SECTIONS = ("limits", "kernels", "stages", "inference", "predict", "train", "scaling", "memory",
              "allocators")
 
 

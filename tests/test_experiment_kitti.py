@@ -22,14 +22,6 @@ def _run(args, cwd, timeout=900):
                         capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-  cwd = tmp_path_factory.mktemp("smoke")
-  out = _run(["--config", "smoke", "--workdir", "run"], cwd)
-  assert out.returncode == 0, out.stderr[-4000:]
-  return cwd, os.path.join(cwd, "run")
-
-
 @pytest.mark.slow
 def test_smoke_run_writes_every_output(smoke_run):
   _, workdir = smoke_run

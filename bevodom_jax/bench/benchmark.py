@@ -29,6 +29,7 @@ import platform
 import time
 from typing import Any, Callable, Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,6 +37,7 @@ import numpy as np
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import geometry, lss, models, poses
+from bevodom_jax.eval import predict as predict_lib
 from bevodom_jax.reference import correlation as ref_corr
 from bevodom_jax.reference import lss as ref_lss
 from bevodom_jax.train import sharding as sharding_lib
@@ -786,7 +788,7 @@ def markdown_table(header: Sequence[str], lines: Sequence[Sequence[Any]]) -> str
 # ---------------------------------------------------------------------------------------------
 # The whole run.
 
-SECTIONS = ("limits", "kernels", "stages", "inference", "train", "scaling", "memory",
+SECTIONS = ("limits", "kernels", "stages", "inference", "predict", "train", "scaling", "memory",
             "allocators")
 
 
@@ -933,6 +935,52 @@ def _inference(run: _Run) -> None:
     run.log(f"  inference B={row['pairs']}: {row['frames_per_s']:.2f} frames/s (pairs/s)")
 
 
+def bench_predict(cfg: config_lib.Config, variables: Any, *, frames: int = 16, seed: int = 0
+                  ) -> dict[str, Any]:
+  """`experiments.predict`'s per-frame path on `frames` synthetic KITTI-size PNG frames: frames/s
+  end to end (PNG decode, resize + K, normalise, encode once, decode the pair) and model only
+  (the `StreamPredictor.push` part of the same frames); two warm-up pushes (compilation) first."""
+  rng = np.random.default_rng(seed)
+  pngs = [cv2.imencode(".png", rng.integers(0, 256, (*KITTI_HW, 3), dtype=np.uint8))[1]
+          for _ in range(frames + 1)]
+  c2e, _ = predict_lib.rig_cam_to_ego(cfg, None)
+
+  def prepare(png):
+    rgb = cv2.cvtColor(cv2.imdecode(png, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    image, K = predict_lib.network_input(rgb, K_KITTI, tuple(cfg.data.image_hw),
+                                         tuple(getattr(cfg.data, "image_rows", (0.0, 1.0))))
+    return predict_lib.normalize_image(image), K
+
+  first, K = prepare(pngs[0])
+  predictor = predict_lib.StreamPredictor(cfg, variables, K, c2e)
+  predictor.push(first)
+  predictor.push(first)  # compiles encode and the pair decode
+  prep_s = push_s = 0.0  # per frame, interleaved: both see the same machine load
+  for png in pngs[1:]:
+    t0 = time.perf_counter()
+    frame = prepare(png)[0]
+    t1 = time.perf_counter()
+    predictor.push(frame)
+    t2 = time.perf_counter()
+    prep_s, push_s = prep_s + t1 - t0, push_s + t2 - t1
+  end_to_end, model_only = prep_s + push_s, push_s
+  return {"name": "predict (per frame, batch 1)", "frames": frames,
+          "image_hw": list(cfg.data.image_hw), "input_hw": list(KITTI_HW),
+          "frames_per_s": frames / end_to_end, "model_frames_per_s": frames / model_only,
+          "encodes": predictor.encode_calls}
+
+
+def _predict(run: _Run) -> None:
+  """`experiments.predict` end to end (incl. PNG decode) and model only, frames/s."""
+  _model(run)
+  row = bench_predict(run.cfg, run.variables)
+  run.results["predict"] = row
+  run.log(f"predict ({run.opts.config}, {row['input_hw'][0]}x{row['input_hw'][1]} PNG -> "
+          f"{row['image_hw'][0]}x{row['image_hw'][1]}, {row['frames']} frames): "
+          f"{row['frames_per_s']:.2f} frames/s end to end, {row['model_frames_per_s']:.2f} "
+          "frames/s model only")
+
+
 def _train(run: _Run) -> None:
   """The train step on 1 device (every batch with "scaling"), then on 2, 4, .. devices."""
   opts, cfg, batches, log = run.opts, run.cfg, run.batches, run.log
@@ -1007,6 +1055,7 @@ _STEPS: tuple[tuple[Callable[[_Run], None], tuple[str, ...] | None], ...] = (
     (_columns_fast_path, None),
     (_stages, ("stages",)),
     (_inference, ("inference",)),
+    (_predict, ("predict",)),
     (_train, ("train", "scaling")),
     (_memory, ("memory",)),
     (_allocators, ("allocators",)),

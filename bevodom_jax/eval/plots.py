@@ -46,22 +46,27 @@ def _as_xy(xy: Any, what: str) -> np.ndarray:
   return xy
 
 
-def plot_trajectories(path_png: str | os.PathLike, estimates: Mapping[str, Any], gt_xy: Any,
-                      title: str = "") -> None:
+def plot_trajectories(path_png: str | os.PathLike, estimates: Mapping[str, Any],
+                      gt_xy: Any = None, title: str = "") -> None:
   """Ground-plane trajectories, estimates against GT (equal aspect, start marked).
 
   Args:
     path_png: output file.
     estimates: {name: f64[N, 2]} positions (ego x forward, y left: plotted as x right, y up).
-    gt_xy: f64[N, 2] GT positions.
+    gt_xy: f64[N, 2] GT positions, or None (no GT: the start is the first estimate's).
   """
-  gt_xy = _as_xy(gt_xy, "gt_xy")
   fig, ax = _new_figure((6.4, 6.4))
-  ax.plot(gt_xy[:, 0], gt_xy[:, 1], color="black", lw=2.0, label="ground truth")
+  start = None
+  if gt_xy is not None:
+    gt_xy = _as_xy(gt_xy, "gt_xy")
+    ax.plot(gt_xy[:, 0], gt_xy[:, 1], color="black", lw=2.0, label="ground truth")
+    start = gt_xy[0]
   for name, xy in estimates.items():
     xy = _as_xy(xy, name)
     ax.plot(xy[:, 0], xy[:, 1], lw=1.3, label=name)
-  ax.plot(gt_xy[0, 0], gt_xy[0, 1], marker="o", color="red", ms=8, ls="none", label="start")
+    start = xy[0] if start is None else start
+  if start is not None:
+    ax.plot(start[0], start[1], marker="o", color="red", ms=8, ls="none", label="start")
   ax.set_aspect("equal", adjustable="datalim")
   _finish(fig, ax, path_png, "x [m]", "y [m]", title)
 
