@@ -47,6 +47,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   p.add_argument("--calib-key", default="P2", help="the calib.txt matrix to use (default P2)")
   p.add_argument("--height", type=float, default=None,
                  help="camera height above the road, m (default: the model's training rig)")
+  p.add_argument("--cam-to-ego-rotation", default="", metavar="R00,R01,...,R22",
+                 help="camera-to-ego rotation, 9 numbers row-major (default: KITTI's rig, camera "
+                      "x right / y down / z forward -> ego x forward / y left / z up)")
   p.add_argument("--out", default="traj.txt", help="trajectory file (default traj.txt)")
   p.add_argument("--format", choices=("kitti", "tum"), default="kitti")
   p.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
@@ -146,13 +149,29 @@ def _resolve_config(args: argparse.Namespace) -> config_lib.Config | None:
     raise PredictError(f"--set: {e}") from None
 
 
+def _rotation(text: str) -> np.ndarray | None:
+  if not text:
+    return None
+  try:
+    values = np.array([float(v) for v in text.split(",")], np.float64)
+  except ValueError:
+    values = np.zeros(0)
+  if values.size != 9:
+    raise PredictError(f"--cam-to-ego-rotation {text!r}: expected 9 comma-separated numbers")
+  rot = values.reshape(3, 3)
+  if np.abs(rot @ rot.T - np.eye(3)).max() > 1e-4 or np.linalg.det(rot) < 0:
+    raise PredictError(f"--cam-to-ego-rotation {text!r}: not a rotation (R R^T != I or det < 0)")
+  return rot
+
+
 def run(args: argparse.Namespace) -> dict:
   """Runs the command; returns {"frames", "poses", "fps", "model_fps", "out"} (frames/s after
   the first frame, which compiles)."""
   K_raw, cam_offset = predict_lib.read_intrinsics(args.calib, args.calib_key)
   count, frames, times = _frames(args.images, args.start, args.end, args.stride)
   cfg, variables = predict_lib.load_model(args.checkpoint, _resolve_config(args))
-  cam_to_ego, warnings = predict_lib.rig_cam_to_ego(cfg, args.height)
+  cam_to_ego, warnings = predict_lib.rig_cam_to_ego(cfg, args.height,
+                                                   _rotation(args.cam_to_ego_rotation))
   for w in warnings:
     print(f"warning: {w}", file=sys.stderr)
   image_hw = tuple(cfg.data.image_hw)

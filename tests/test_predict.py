@@ -172,6 +172,18 @@ def test_height_warning(smoke_export, tmp_path, capsys):
   assert "camera height 2 m differs from the 1.65 m" in capsys.readouterr().err
 
 
+def test_rotation_option_warns_and_is_checked(smoke_export, tmp_path, capsys):
+  # The KITTI rig turned by 90 deg about the ego z axis: runs, with a warning.
+  turned = "1,0,0,0,0,1,0,-1,0"  # rows of R_z(90 deg) @ CAM_TO_EGO[:3, :3]
+  assert predict_cli.main(_args(smoke_export, "--fps-only", "--end", "2",
+                                "--cam-to-ego-rotation", turned)) == 0
+  assert "rotation differs" in capsys.readouterr().err
+  assert "not a rotation" in _error(capsys, _args(smoke_export, "--fps-only",
+                                                  "--cam-to-ego-rotation", "1,0,0,0,1,0,0,0,2"))
+  assert "9 comma-separated" in _error(capsys, _args(smoke_export, "--fps-only",
+                                                     "--cam-to-ego-rotation", "1,0"))
+
+
 # ---------------------------------------------------------------------------------------------
 # The trained smoke model: predict == the evaluation's trajectory.
 
