@@ -1,6 +1,7 @@
 """Shared pieces of the training-at-scale tests (test_train / sharding / checkpoint / resume /
 multihost): one small config of the REAL model, deterministic host batches keyed by data position,
-and the settings that keep CPU compiles short. Also imported by the subprocess scripts.
+and the settings that keep CPU compiles short (`fast_compiles_fixture`, the one fast-compile fixture
+of the suite, also used by test_models / test_benchmark). Also imported by the subprocess scripts.
 
 Every test that compiles a step uses `test_config()` unchanged (or with train.* overrides only),
 so the whole set shares one compiled 8-device step.

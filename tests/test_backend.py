@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 _CASE = """
 import os
 os.environ.pop("XLA_FLAGS", None)
@@ -23,6 +25,7 @@ def _max_error(prelude: str) -> float:
   return float(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_importing_bevodom_jax_first_protects_the_jitted_expression():
   # The same expression the correlation builds; rtol-scale error of fp32 sums over 8 channels.
   assert _max_error("import bevodom_jax") < 1e-4

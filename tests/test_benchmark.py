@@ -19,17 +19,14 @@ from bevodom_jax import correlation, lss
 from bevodom_jax.bench import benchmark
 from experiments.configs import kitti as presets
 
+import _train_testlib as lib
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.fixture(scope="module")
-def fast_compiles():
-  """The smoke model's compiles are slow with full optimisation (see tests/test_models.py); the
-  harness test checks plumbing and values, not speed."""
-  previous = jax.config.read("jax_disable_most_optimizations")
-  jax.config.update("jax_disable_most_optimizations", True)
-  yield
-  jax.config.update("jax_disable_most_optimizations", previous)
+# The smoke model's compiles are slow with full optimisation (see tests/test_models.py); the
+# harness test checks plumbing and values, not speed.
+fast_compiles = pytest.fixture(scope="module")(lib.fast_compiles_fixture)
 
 
 def test_time_calls_counts_and_stats():
@@ -115,6 +112,7 @@ def test_targets_from_rows():
   assert benchmark.fastest_variant(rows, "correlation", where="crop+halo") == "banded"
 
 
+@pytest.mark.slow
 def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   fake_tcmalloc = tmp_path / "libtcmalloc_minimal.so.4"  # only passed to the fake runner
   fake_tcmalloc.write_bytes(b"")
@@ -181,6 +179,7 @@ def test_unknown_section_is_an_error():
                             get_config=presets.get_config)
 
 
+@pytest.mark.slow
 def test_cli_limits_with_simulated_devices(tmp_path):
   out = tmp_path / "limits.json"
   md = tmp_path / "section.md"

@@ -38,6 +38,7 @@ def test_paper_preset_values():
   assert config_lib.eval_frame_step(cfg.data, "09") == 2
 
 
+@pytest.mark.slow
 def test_import_does_not_pull_tensorflow():
   import subprocess
   import sys

@@ -76,39 +76,16 @@ def test_halo_correlation_has_no_border_zeros():
 # ---------------------------------------------------------------------------------------------
 # Real shapes under jit. Regression test: on jax 0.10.2 CPU, XLA's YNNPACK fusion miscompiles the
 # masked-multiply form `sum(f1 * roll(f2)) * mask` of a vmapped dynamic roll at these shapes
-# (correlation.py docstring); the default and both implementations must be right here.
+# (correlation.py docstring); the default and every implementation must be right here. The forward
+# pass of every form in the model's composed form (correlation / C, channels-first round trip) at
+# 2x128x128x8 and 2x38x70x80 is tested in tests/test_kernel_variants.py
+# (test_every_form_real_shapes_composed_and_backward).
 
 
-def _composed(fn, r, impl):
-  """The model's use: correlation / C, plus a layout round trip (channels-first and back)."""
-
-  def composed(f1, f2):
-    corr = fn(f1, f2, r, impl=impl) / f1.shape[-1]  # [B, X, Y, K]
-    return jnp.moveaxis(jnp.moveaxis(corr, -1, 1), 1, -1)
-
-  return jax.jit(composed)
-
-
-@pytest.mark.parametrize("impl", IMPLS)
-def test_local_correlation_real_shape_composed(impl):
-  f1, f2 = _maps(4, (2, 128, 128, 8))
-  got = np.asarray(_composed(correlation.local_correlation, 3, impl)(f1, f2))
-  want = ref.local_correlation(f1, f2, 3) / 8
-  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("impl", IMPLS)
-def test_halo_correlation_real_shape_composed(impl):
+def test_default_impl_local_correlation_real_halo_map():
   f1, f2 = _maps(5, (2, 32 + 6, 64 + 6, 80))
-  got = np.asarray(_composed(correlation.halo_correlation, 3, impl)(f1, f2))
-  want = ref.halo_correlation(f1, f2, 3) / 80
-  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   plain = np.asarray(jax.jit(correlation.local_correlation, static_argnums=2)(f1, f2, 3))
   np.testing.assert_allclose(plain, ref.local_correlation(f1, f2, 3), rtol=1e-5, atol=1e-4)
-
-
-def test_default_impl_is_slice():
-  assert correlation.DEFAULT_IMPL == "slice"
 
 
 @pytest.mark.parametrize("fn_name,shape", [("local_correlation", (2, 128, 128, 8)),

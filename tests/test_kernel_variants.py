@@ -41,10 +41,20 @@ def _lift_splat(lss_cfg, image_hw, stride, halo):
 # Lift-splat.
 
 
-def test_splat_names_keep_the_existing_ones():
-  assert lss.SPLATS[:2] == ("matmul", "segment_sum")
-  assert set(NEW_SPLATS) <= set(lss.SPLATS)
-  assert config_lib.LSSConfig().splat == "columns"  # the fastest (README "Benchmarks")
+def test_every_splat_has_a_parity_test_and_the_default_splat_matches_twin():
+  """Every lss.SPLATS name is parametrised in a twin-parity test ("matmul" / "segment_sum" in
+  tests/test_lss.py, NEW_SPLATS here), and lift_splat with the default LSSConfig.splat (the one
+  the model runs; _SMALL leaves it unset) gives the twin's values under jit."""
+  assert set(lss.SPLATS) == {"matmul", "segment_sum", *NEW_SPLATS}
+  assert _SMALL.splat == config_lib.LSSConfig().splat in lss.SPLATS
+  K, cam_to_ego = _small_cameras()
+  probs, context = _inputs(3, 2, 4, 8, _SMALL.num_depth_bins, 3)
+  got = np.asarray(_lift_splat(_SMALL, _SMALL_HW, _SMALL_STRIDE, 1)(probs, context, K, cam_to_ego))
+  want, closest = ref_lss.lift_splat(probs, context, K, cam_to_ego, _SMALL_HW, _SMALL_STRIDE,
+                                     _SMALL, 1)
+  assert closest > 1e-4
+  assert np.count_nonzero(np.abs(want).sum(-1)) > 20
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
 def _pitched(cam_to_ego, radians):
@@ -186,13 +196,26 @@ def _maps(seed, shape):
           rng.standard_normal(shape).astype(np.float32))
 
 
-def test_impl_names_keep_the_existing_ones_and_default_is_known():
-  assert correlation.IMPLS[:2] == ("slice", "roll") and "banded" in correlation.IMPLS
-  assert correlation.DEFAULT_IMPL in correlation.IMPLS
-  assert set(correlation.FASTEST_IMPL.values()) <= set(correlation.IMPLS)
-  assert correlation.default_impl("no-such-backend") == correlation.DEFAULT_IMPL
-  assert correlation.default_impl() == correlation.FASTEST_IMPL.get(jax.default_backend(),
-                                                                     correlation.DEFAULT_IMPL)
+def test_every_backends_default_impl_is_a_form_and_matches_twin():
+  """With no impl, local_/halo_correlation use default_impl(): on every backend (a measured one or
+  not) that is a form in IMPLS, each of those forms and the call without impl give the twin's
+  values under jit, and every form is parametrised in a parity test (test_correlation.py: "slice",
+  "roll"; here: "banded")."""
+  assert set(correlation.IMPLS) == {"slice", "roll", "banded"}
+  defaults = {correlation.default_impl(b) for b in (*correlation.FASTEST_IMPL, "no-such-backend")}
+  assert defaults <= set(correlation.IMPLS) and correlation.default_impl() in defaults
+  r = 2
+  f1, f2 = _maps(11, (2, 9, 13, 4))
+  h1, h2 = _maps(12, (2, 9 + 2 * r, 13 + 2 * r, 4))
+  want_local = ref_corr.local_correlation_loops(f1, f2, r)
+  want_halo = ref_corr.halo_correlation(h1, h2, r)
+  for impl in (*sorted(defaults), None):
+    local = jax.jit(functools.partial(correlation.local_correlation, max_shift=r, impl=impl))
+    halo = jax.jit(functools.partial(correlation.halo_correlation, max_shift=r, impl=impl))
+    np.testing.assert_allclose(np.asarray(local(f1, f2)), want_local, rtol=1e-5, atol=1e-5,
+                               err_msg=str(impl))
+    np.testing.assert_allclose(np.asarray(halo(h1, h2)), want_halo, rtol=1e-5, atol=1e-5,
+                               err_msg=str(impl))
 
 
 # Y not a multiple of the block, Y < block, r = 0, r >= X and Y (those channels are 0).

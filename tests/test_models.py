@@ -17,6 +17,8 @@ from bevodom_jax.reference import deform_conv as ref_deform_conv
 from bevodom_jax.train import losses
 from experiments.configs import kitti as kitti_configs
 
+import _train_testlib as lib
+
 # KITTI-like camera (docs/reference.md §1.2) scaled to the network input; cam_to_ego as in
 # DESIGN.md.
 CAM_TO_EGO = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], np.float32)
@@ -30,14 +32,9 @@ def _camera(batch, image_hw, fx_scale=1.0):
   return np.repeat(K[None], batch, 0), np.repeat(CAM_TO_EGO[None], batch, 0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _fast_compiles():
-  """XLA CPU spends ~30 s optimising the smoke model's init (per-param RNG); these tests check
-  values, not speed, so compile with most optimisations off (restored after this module)."""
-  previous = jax.config.read("jax_disable_most_optimizations")
-  jax.config.update("jax_disable_most_optimizations", True)
-  yield
-  jax.config.update("jax_disable_most_optimizations", previous)
+# XLA CPU spends ~30 s optimising the smoke model's init (per-param RNG); these tests check
+# values, not speed, so compile with most optimisations off (restored after this module).
+fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_fixture)
 
 
 def _count(tree):
@@ -372,6 +369,7 @@ def test_stage_methods_compose_to_the_model(preset, smoke):
                                atol=1e-6)
 
 
+@pytest.mark.slow
 def test_smoke_forward_backward_trains(smoke):
   """Finite, nonzero gradients in every part (also through the lift-splat into the depth head) and
   the loss falls over a few Adam steps on one fixed batch."""

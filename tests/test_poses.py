@@ -302,6 +302,7 @@ def test_numpy_and_jnp_agree(use_jit):
     np.testing.assert_allclose(got32, want, atol=2e-6 * scale, err_msg=name)
 
 
+@pytest.mark.slow
 def test_host_use_does_not_import_jax_or_tensorflow():
   code = ("import sys, numpy as np\n"
           "from bevodom_jax import poses\n"

@@ -148,6 +148,7 @@ def assert_step_close(got, ref, noise, what: str):
     assert e <= bound, f"{what}: batch_stats {jax.tree_util.keystr(path)}: {e:.3g} > {bound:.3g}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("num_devices", [2, 4, 8])
 def test_step_matches_one_device(start, reference, num_devices):
   ref, noise = reference
@@ -155,6 +156,7 @@ def test_step_matches_one_device(start, reference, num_devices):
                     f"shard_map on {num_devices} devices vs 1 device")
 
 
+@pytest.mark.slow
 def test_jit_and_shard_map_forms_agree(start, reference):
   ref, noise = reference
   assert_step_close(one_step(start, 8, "jit"), ref, noise, "jit on 8 devices vs 1 device")

@@ -368,6 +368,7 @@ def test_resume_atomic_and_parameter_check(tmp_path, monkeypatch):
   assert os.path.isdir(foreign)
 
 
+@pytest.mark.slow
 def test_cli_with_two_workers(tmp_path):
   out = str(tmp_path / "root")
   env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -65,6 +65,7 @@ def _run_cli(*args):
                         text=True, cwd=REPO, env=env, timeout=120)
 
 
+@pytest.mark.slow
 def test_importing_the_package_does_not_import_tensorflow():
   code = ("import sys, bevodom_jax, bevodom_jax.data.example_spec, "
           "bevodom_jax.data.input_pipeline, data_prep.kitti, data_prep.tfrecord_writer; "
@@ -212,6 +213,7 @@ def test_rerun_is_a_no_op_and_a_different_dataset_needs_overwrite(layout, built,
       "03-00000-of-00002.tfrecord", "03-00001-of-00002.tfrecord"]
 
 
+@pytest.mark.slow
 def test_cli_missing_root_exits_with_a_message(tmp_path):
   res = _run_cli("--kitti-root", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"))
   assert res.returncode == 2

@@ -171,6 +171,7 @@ def test_eval_step_masked_global_means(mesh8, host_state):
 # The loop.
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_logs_checkpoints_and_resumes(tmp_path):
   workdir = str(tmp_path / "run")
   cfg = lib.test_config("train.steps=4", "train.checkpoint_every=2", "train.log_every=2",
@@ -219,6 +220,7 @@ def test_train_and_evaluate_logs_checkpoints_and_resumes(tmp_path):
   assert [r["step"] for r in writer.read_metrics(workdir) if "train/loss" in r] == [2, 4, 6]
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_stops_and_keeps_good_checkpoint(tmp_path):
   workdir = str(tmp_path / "nan")
   cfg = lib.test_config("train.steps=4", "train.checkpoint_every=2", "train.log_every=4")
@@ -254,6 +256,7 @@ np.save(sys.argv[3], np.concatenate([np.asarray(pose["xy"]), np.asarray(pose["co
 """
 
 
+@pytest.mark.slow
 def test_export_loads_on_plain_cpu(tmp_path, mesh8, host_state):
   """export_params -> load_params in a fresh process with one CPU device (no mesh, no pickle):
   the same poses as eval_step on the 8-device mesh."""
