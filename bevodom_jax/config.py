@@ -24,7 +24,8 @@ class DataConfig:
   # Empty: use the embedded synthetic world (generated and cached under `synthetic_root`).
   kitti_root: str = ""
   synthetic_root: str = "runs/cache/synthetic"
-  # TFRecord dataset root; empty: `<kitti_root or synthetic_root>/../tfrecords-<hash>` chosen by the run.
+  # TFRecord root: a per-sequence cache folder (`<seq>/` each) or a single-folder dataset; empty:
+  # the run's `$BEVODOM_CACHE` (else runs/cache)`/tfrecords/<root name>-<hash>` (data_prep.kitti).
   tfrecord_root: str = ""
   train_sequences: tuple[str, ...] = ("00", "01", "02", "03", "04", "05", "06", "07", "08")
   test_sequences: tuple[str, ...] = ("09", "10")

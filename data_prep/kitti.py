@@ -5,11 +5,17 @@
   python -m data_prep.kitti --benchmark --out DIR      # tf.data examples/s at data.image_hw
 
 Input layout (read by `data_prep.kitti_layout`): `<root>/sequences/XX/{image_2/*.png, calib.txt,
-times.txt}` and `<root>/poses/XX.txt`. Output: one split per sequence,
+times.txt}` and `<root>/poses/XX.txt`. Output (`--out`): one split per sequence,
 `<seq>-00000-of-000NN.tfrecord` shards (frames contiguous and in order, each frame stored once) +
 `manifest.json` (written last). The build is resumable: rerun the same command after an
 interruption and finished shards are kept (checked against their recorded plan, size and source
 fingerprint). Layout of a record: `bevodom_jax.data.example_spec`.
+
+  python -m data_prep.kitti --kitti-root /data/kitti --cache-dir runs/cache --sequences 00,01
+
+`--cache-dir` builds the per-sequence cache instead (`build_cache`: one such folder per sequence,
+each with its own fingerprint, under a lock, published by a rename), the one that
+`python -m experiments.kitti` reads: another split reuses the sequences built and builds the rest.
 """
 
 from __future__ import annotations
@@ -17,9 +23,11 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
+import shutil
 import sys
 from typing import Any, Sequence
 
@@ -135,17 +143,22 @@ def _frame_examples(seq: Any, seq_id: int, ego: np.ndarray, ego3: np.ndarray, lo
     progress.update(1)
 
 
-def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None = None, *,
-                  frames_per_shard: int = 256, workers: int = 2, overwrite: bool = False,
-                  progress: bool = True) -> dict[str, Any]:
-  """Builds (or resumes, or confirms) the TFRecord dataset of `sequences`; returns the manifest.
+@dataclasses.dataclass(frozen=True)
+class _Inputs:
+  """What a build of `seqs` is made from, and the fingerprints it is checked against."""
 
-  `sequences=None`: every sequence under `kitti_root` that has a poses file. A complete dataset of
-  the same inputs in `out_dir` is left as is; a different one is an error unless `overwrite`.
-  """
-  kitti_root = os.path.abspath(kitti_root)
+  seqs: list[Any]
+  ids: dict[str, int]
+  poses: dict[str, tuple[np.ndarray, np.ndarray]]
+  plans: list[tfrecord_writer.ShardPlan]
+  fingerprints: list[str]
+  build_fp: str
+
+
+def _inputs(kitti_root: str, sequences: Sequence[str] | None, frames_per_shard: int,
+            ids: dict[str, int] | None = None) -> _Inputs:
   seqs = load_sequences(kitti_root, sequences)
-  ids = sequence_ids([s.name for s in seqs])
+  ids = ids or sequence_ids([s.name for s in seqs])
   poses = {s.name: (np.asarray(s.ego_poses(), np.float64), np.asarray(s.ego_poses_3dof(),
                                                                       np.float64)) for s in seqs}
   for s in seqs:
@@ -159,6 +172,23 @@ def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None
   fingerprints = [_shard_fingerprint(p, by_name[p.sequence], ids[p.sequence],
                                      *poses[p.sequence]) for p in plans]
   build_fp = hashlib.sha256("".join(fingerprints).encode()).hexdigest()
+  return _Inputs(seqs, ids, poses, plans, fingerprints, build_fp)
+
+
+def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None = None, *,
+                  frames_per_shard: int = 256, workers: int = 2, overwrite: bool = False,
+                  progress: bool = True, ids: dict[str, int] | None = None) -> dict[str, Any]:
+  """Builds (or resumes, or confirms) the TFRecord dataset of `sequences`; returns the manifest.
+
+  `sequences=None`: every sequence under `kitti_root` that has a poses file. A complete dataset of
+  the same inputs in `out_dir` is left as is; a different one is an error unless `overwrite`.
+  `ids`: sequence name -> id (default `sequence_ids` of the sequences built).
+  """
+  kitti_root = os.path.abspath(kitti_root)
+  inp = _inputs(kitti_root, sequences, frames_per_shard, ids)
+  seqs, ids, poses, plans, fingerprints, build_fp = (
+      inp.seqs, inp.ids, inp.poses, inp.plans, inp.fingerprints, inp.build_fp)
+  by_name = {s.name: s for s in seqs}
 
   os.makedirs(out_dir, exist_ok=True)
   manifest_path = os.path.join(out_dir, spec.MANIFEST_NAME)
@@ -218,6 +248,122 @@ def build_dataset(kitti_root: str, out_dir: str, sequences: Sequence[str] | None
 
 
 # ---------------------------------------------------------------------------------------------
+# Per-sequence cache: one dataset folder per sequence, shared by every split.
+
+CACHE_ENV = "BEVODOM_CACHE"
+DEFAULT_CACHE = os.path.join("runs", "cache")
+
+
+def default_cache_dir() -> str:
+  """`$BEVODOM_CACHE` if set, else `runs/cache` (under the current folder), absolute."""
+  return os.path.abspath(os.environ.get(CACHE_ENV) or DEFAULT_CACHE)
+
+
+def dataset_cache_dir(kitti_root: str, cache_dir: str = "") -> str:
+  """`<cache_dir>/tfrecords/<root name>-<hash of its real path>`: the cache folder of one root."""
+  root = os.path.realpath(kitti_root)
+  key = hashlib.sha256(root.encode()).hexdigest()[:10]
+  return os.path.join(os.path.abspath(cache_dir or default_cache_dir()), "tfrecords",
+                      f"{os.path.basename(root) or 'root'}-{key}")
+
+
+def cache_sequence_id(name: str) -> int:
+  """The id of a sequence in a cache, a function of its name alone (so that every split gets the
+  same one): int(name) for a number ("09" -> 9, as `sequence_ids`), else a 31-bit name hash."""
+  if name.isdigit() and int(name) < 2**31:
+    return int(name)
+  return int.from_bytes(hashlib.sha256(name.encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+def _published_fingerprint(seq_dir: str) -> str:
+  try:
+    with open(os.path.join(seq_dir, spec.MANIFEST_NAME)) as f:
+      old = json.load(f)
+  except (OSError, json.JSONDecodeError):
+    return ""
+  return old.get("build_fingerprint", "") if old.get("spec_version") == spec.SPEC_VERSION else ""
+
+
+def _fsync_dir(path: str) -> None:
+  fd = os.open(path, os.O_RDONLY)
+  try:
+    os.fsync(fd)
+  finally:
+    os.close(fd)
+
+
+def _publish(partial: str, final: str) -> None:
+  """Moves the finished folder `partial` to `final` by renames (a reader sees the old or the new
+  folder, or, during a rebuild's swap, none), then deletes the old one."""
+  parent = os.path.dirname(final)
+  old = None
+  if os.path.exists(final):
+    old = os.path.join(parent, f".{os.path.basename(final)}.old-{os.getpid()}")
+    os.rename(final, old)
+  os.rename(partial, final)
+  _fsync_dir(parent)
+  if old is not None:
+    shutil.rmtree(old)
+
+
+def build_cache(kitti_root: str, cache_dir: str, sequences: Sequence[str] | None = None, *,
+                frames_per_shard: int = 256, workers: int = 2, overwrite: bool = False,
+                progress: bool = True) -> dict[str, str]:
+  """Builds the missing or out-of-date sequences of the per-sequence cache `cache_dir`.
+
+  Each sequence is a dataset folder `<cache_dir>/<seq>/` of its own (shards + manifest with the
+  fingerprint of its sources). Under the lock `<cache_dir>/<seq>.lock` (fcntl.flock; a second
+  build of the same sequence waits, then finds it built) a sequence is reused when its recorded
+  fingerprint equals the sources', else built (or resumed) in `<cache_dir>/.<seq>.partial/` and
+  published by a directory rename. `overwrite`: rebuild the sequences even when up to date.
+  `sequences=None`: every sequence with a poses file. Returns name -> "reused" | "built" |
+  "rebuilt". Read it with `example_spec.read_manifest(cache_dir)`.
+  """
+  kitti_root = os.path.abspath(kitti_root)
+  names = (list(sequences) if sequences is not None
+           else [s.name for s in load_sequences(kitti_root, None)])
+  if len(set(names)) != len(names):
+    raise BuildError(f"sequences lists a sequence twice: {names}")
+  for name in names:
+    if name.startswith("."):
+      raise BuildError(f"sequence name {name!r}: a cache sequence name must not start with '.'")
+  try:
+    os.makedirs(cache_dir, exist_ok=True)
+  except OSError as e:
+    raise BuildError(f"cache folder {cache_dir}: cannot create ({e.strerror}); set "
+                     f"${CACHE_ENV} or pass --cache-dir") from None
+  status = {}
+  for name in names:
+    ids = {name: cache_sequence_id(name)}
+    final = os.path.join(cache_dir, name)
+    with open(os.path.join(cache_dir, name + ".lock"), "a+") as lock:
+      try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+      except BlockingIOError:
+        print(f"sequence {name}: another process is building it in {cache_dir}; waiting",
+              file=sys.stderr)
+        fcntl.flock(lock, fcntl.LOCK_EX)
+      build_fp = _inputs(kitti_root, [name], frames_per_shard, ids).build_fp
+      old_fp = _published_fingerprint(final)
+      if old_fp == build_fp and not overwrite:
+        status[name] = "reused"
+        continue
+      if overwrite and old_fp:
+        print(f"sequence {name}: rebuilding in {final} (forced: --overwrite)", file=sys.stderr)
+      elif os.path.exists(final):
+        print(f"sequence {name}: source changed (fingerprint {old_fp[:12] or 'unreadable'} -> "
+              f"{build_fp[:12]}); rebuilding {final}", file=sys.stderr)
+      else:
+        print(f"sequence {name}: building {final}", file=sys.stderr)
+      partial = os.path.join(cache_dir, f".{name}.partial")
+      build_dataset(kitti_root, partial, [name], frames_per_shard=frames_per_shard,
+                    workers=workers, overwrite=True, progress=progress, ids=ids)
+      status[name] = "rebuilt" if os.path.exists(final) else "built"
+      _publish(partial, final)
+  return status
+
+
+# ---------------------------------------------------------------------------------------------
 # CLI.
 
 
@@ -226,14 +372,19 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
       prog="python -m data_prep.kitti", description=__doc__,
       formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--kitti-root", help="KITTI odometry root (holds sequences/ and poses/)")
-  p.add_argument("--out", required=True, help="output folder of the TFRecord dataset")
+  p.add_argument("--out", default="", help="output folder of a single-folder TFRecord dataset")
+  p.add_argument("--cache-dir", default="",
+                 help="instead of --out: build the per-sequence cache of --kitti-root under this "
+                      "folder (<cache-dir>/tfrecords/<root>-<hash>/<seq>/; what "
+                      "`python -m experiments.kitti` uses)")
   p.add_argument("--sequences", help="comma-separated sequence names (default: every sequence "
                  "with a poses file)")
   p.add_argument("--frames-per-shard", type=int, default=256,
                  help="frames per shard (default 256; ~200 MB at KITTI size)")
   p.add_argument("--workers", type=int, default=2, help="threads reading/checking PNGs")
   p.add_argument("--overwrite", action="store_true",
-                 help="replace a different complete dataset in --out")
+                 help="replace a different complete dataset in --out; with --cache-dir: "
+                      "rebuild the sequences even when up to date")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
   b = p.add_argument_group("benchmark (tf.data throughput; not a test)")
   b.add_argument("--benchmark", action="store_true",
@@ -250,6 +401,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _benchmark(args: argparse.Namespace) -> None:
+  if not args.out:
+    raise BuildError("--benchmark needs --out DIR")
   manifest = os.path.join(args.out, spec.MANIFEST_NAME)
   if not os.path.exists(manifest):
     root = args.kitti_root
@@ -278,7 +431,17 @@ def main(argv: Sequence[str] | None = None) -> int:
       return 0
     if not args.kitti_root:
       raise BuildError("--kitti-root is required (except with --benchmark)")
+    if bool(args.out) == bool(args.cache_dir):
+      raise BuildError("pass exactly one of --out DIR (one folder) and --cache-dir DIR "
+                       "(per-sequence cache)")
     seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
+    if args.cache_dir:
+      out = dataset_cache_dir(args.kitti_root, args.cache_dir)
+      status = build_cache(args.kitti_root, out, seqs, frames_per_shard=args.frames_per_shard,
+                           workers=args.workers, overwrite=args.overwrite,
+                           progress=not args.no_progress)
+      print(f"{out}: " + ", ".join(f"{k} {v}" for k, v in status.items()))
+      return 0
     manifest = build_dataset(args.kitti_root, args.out, seqs,
                              frames_per_shard=args.frames_per_shard, workers=args.workers,
                              overwrite=args.overwrite, progress=not args.no_progress)

@@ -67,7 +67,9 @@ def serialize_frame(values: dict[str, Any]) -> bytes:
       feature[f.name] = tf.train.Feature(
           bytes_list=tf.train.BytesList(value=[spec.float64_bytes(v)]))
   example = tf.train.Example(features=tf.train.Features(feature=feature))
-  return example.SerializeToString()
+  # deterministic: map entries in key order, so every process writes the same bytes (the
+  # default order varies between processes, and so would the shard sha256s of two builds).
+  return example.SerializeToString(deterministic=True)
 
 
 def write_json_atomic(path: str, obj: Any) -> None:

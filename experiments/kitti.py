@@ -1,7 +1,8 @@
 """`python -m experiments.kitti`: BEV-ODOM on KITTI odometry, end to end.
 
-With no arguments: generates (or reuses) the synthetic KITTI-layout world, builds (or reuses) its
-TFRecord dataset, trains the `cpu` preset, evaluates on the test sequences (09, 10) beside the
+With no arguments: generates (or reuses) the synthetic KITTI-layout world, builds (or reuses) the
+TFRecords of its sequences (a per-sequence cache under `$BEVODOM_CACHE`, else `runs/cache`, shared
+by every split), trains the `cpu` preset, evaluates on the test sequences (09, 10) beside the
 classical and mean-motion baselines and writes `<workdir>/eval/{metrics.json, report.md, ...}`.
 With `--kitti-root DIR` the same on real KITTI (train 00-08, test 09 and 10).
 
@@ -29,6 +30,7 @@ import jax  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
 
 from bevodom_jax import config as config_lib  # noqa: E402
+from bevodom_jax.data import example_spec as spec  # noqa: E402
 from bevodom_jax.eval import evaluation  # noqa: E402
 from bevodom_jax.eval import inference  # noqa: E402
 from bevodom_jax.train import distributed  # noqa: E402
@@ -56,6 +58,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                  help="config override, e.g. train.steps=100 or data.test_sequences=09,10 "
                       "(repeatable; unknown keys fail)")
+  p.add_argument("--cache-dir", default="",
+                 help="dataset cache folder (default $BEVODOM_CACHE, else runs/cache): the "
+                      "TFRecords of the root go to <cache-dir>/tfrecords/<root>-<hash>/<seq>/, "
+                      "shared by every split; data.tfrecord_root=DIR names the folder itself")
+  p.add_argument("--overwrite", action="store_true",
+                 help="rebuild the run's cached sequences even when up to date")
   p.add_argument("--eval-only", action="store_true", help="skip training; evaluate --checkpoint")
   p.add_argument("--checkpoint", default="",
                  help="with --eval-only: a checkpoint step folder (<workdir>/checkpoints/<step>) "
@@ -87,8 +95,14 @@ def resolve_config(args: argparse.Namespace) -> config_lib.Config:
     raise UsageError(f"--set: {e}") from None
 
 
-def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
-  """Generates / checks the KITTI-layout root and builds the TFRecords; returns (cfg, root)."""
+def prepare_data(cfg: config_lib.Config, cache_dir: str = "",
+                 overwrite: bool = False) -> tuple[config_lib.Config, str]:
+  """Generates / checks the KITTI-layout root and builds (or reuses) the TFRecords of the run's
+  sequences in the per-sequence cache; returns (cfg with data.tfrecord_root set, root).
+
+  `data.tfrecord_root` set: that folder is the cache (or, holding a manifest.json, a single-folder
+  dataset read as is); else `kitti_build.dataset_cache_dir(root, cache_dir)`.
+  """
   sequences = list(dict.fromkeys(cfg.data.train_sequences + cfg.data.test_sequences))
   if cfg.data.kitti_root:
     root = os.path.abspath(cfg.data.kitti_root)
@@ -116,11 +130,17 @@ def prepare_data(cfg: config_lib.Config) -> tuple[config_lib.Config, str]:
                          seed=cfg.data.synthetic_seed, **style)
     except ValueError as e:  # unknown sequence name, a folder of other parameters, ...
       raise UsageError(f"synthetic world {root}: {e}") from None
-  tf_root = cfg.data.tfrecord_root or os.path.join(
-      os.path.dirname(root), os.path.basename(root) + "-tfrecords")
+  tf_root = cfg.data.tfrecord_root
   try:
-    kitti_build.build_dataset(root, tf_root, sequences)
-  except (kitti_layout.KittiFormatError, kitti_build.BuildError) as e:
+    if tf_root and os.path.exists(os.path.join(tf_root, spec.MANIFEST_NAME)):
+      # A single-folder dataset (`python -m data_prep.kitti --out`): read as is.
+      info = spec.read_manifest(tf_root)
+      for name in sequences:
+        info.sequence(name)
+    else:
+      tf_root = tf_root or kitti_build.dataset_cache_dir(root, cache_dir)
+      kitti_build.build_cache(root, tf_root, sequences, overwrite=overwrite)
+  except (kitti_layout.KittiFormatError, kitti_build.BuildError, spec.DatasetError) as e:
     raise UsageError(str(e)) from None
   cfg = config_lib.replace(cfg, "data.tfrecord_root", os.path.abspath(tf_root))
   return cfg, root
@@ -161,9 +181,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
   distributed.initialize(cfg.mesh)  # before any JAX computation
   if jax.process_count() > 1:
     if jax.process_index() == 0:  # one process writes the (shared) data folders
-      prepare_data(cfg)
+      prepare_data(cfg, args.cache_dir, args.overwrite)
     multihost_utils.sync_global_devices("bevodom_jax: data ready")
-  cfg, kitti_root = prepare_data(cfg)  # after the barrier: only finds the data complete
+    cfg, kitti_root = prepare_data(cfg, args.cache_dir)  # finds the data complete
+  else:
+    cfg, kitti_root = prepare_data(cfg, args.cache_dir, args.overwrite)
   if args.eval_only:
     state = _load_state(cfg, args.checkpoint)
     summary: dict[str, Any] = {"checkpoint": os.path.abspath(args.checkpoint)}

@@ -10,6 +10,11 @@ A dataset folder holds, per split (one split per sequence, named by the sequence
   `manifest.json`                   written LAST: its presence is what makes the folder a dataset.
 Each frame is stored once, as a `tf.train.Example` with the features in `FEATURES`; pairs are
 formed by the input pipeline, not on disk.
+
+A per-sequence cache folder (`data_prep.kitti.build_cache`) holds one such dataset folder per
+sequence, `<cache>/<seq>/` (its own manifest and source fingerprint, published by a directory
+rename), plus `<seq>.lock` files and `.<seq>.partial/` builds in progress. `read_manifest` reads
+either kind: a cache folder reads as the union of its published sequences.
 """
 
 from __future__ import annotations
@@ -180,21 +185,67 @@ class DatasetInfo:
 
   def sequence(self, name: str) -> SequenceInfo:
     if name not in self.sequences:
-      raise DatasetError(f"{os.path.join(self.root, MANIFEST_NAME)}: no sequence {name!r}; "
-                         f"the dataset holds {sorted(self.sequences)}")
+      where = (os.path.join(self.root, MANIFEST_NAME) if self.manifest.get("layout") != LAYOUT_CACHE
+               else f"{self.root} (per-sequence cache)")
+      raise DatasetError(f"{where}: no sequence {name!r}; the dataset holds "
+                         f"{sorted(self.sequences)}")
     return self.sequences[name]
 
 
+LAYOUT_CACHE = "per_sequence_cache"
+
+
+def cached_sequences(root: str) -> list[str]:
+  """Names of the published sequence folders (`<root>/<seq>/manifest.json`) of a cache folder."""
+  if not os.path.isdir(root):
+    return []
+  return sorted(n for n in os.listdir(root) if not n.startswith(".") and os.path.isfile(
+      os.path.join(root, n, MANIFEST_NAME)))
+
+
 def read_manifest(root: str) -> DatasetInfo:
-  """Reads and checks `<root>/manifest.json`; refuses folders without one (incomplete builds)."""
+  """Reads and checks `<root>/manifest.json`, or the union of a per-sequence cache folder's
+  `<root>/<seq>/manifest.json`; refuses folders with neither (incomplete builds)."""
   path = os.path.join(root, MANIFEST_NAME)
   if not os.path.isdir(root):
     raise DatasetError(f"TFRecord dataset folder {root!r} does not exist")
   if not os.path.exists(path):
+    names = cached_sequences(root)
+    if names:
+      return _read_cache(root, names)
     raise DatasetError(
         f"{path} not found: {root!r} is not a complete TFRecord dataset (the manifest is written "
-        f"last, so the build was not run or was interrupted). Build or resume it with "
+        f"last, so the build was not run or was interrupted) and holds no published sequence "
+        f"folder (<seq>/{MANIFEST_NAME}). Build or resume it with "
         f"`python -m data_prep.kitti --kitti-root DIR --out {root}`.")
+  return _read_folder(root)
+
+
+def _read_cache(root: str, names: list[str]) -> DatasetInfo:
+  """The union of the sequence folders `names` of a cache folder, as one `DatasetInfo`."""
+  sequences: dict[str, SequenceInfo] = {}
+  merged: dict[str, Any] = {"format": FORMAT, "spec_version": SPEC_VERSION,
+                            "layout": LAYOUT_CACHE, "shards": [], "sequences": []}
+  by_id: dict[int, str] = {}
+  for name in names:
+    part = _read_folder(os.path.join(root, name))
+    if list(part.sequences) != [name]:
+      raise DatasetError(f"{os.path.join(root, name, MANIFEST_NAME)}: holds sequences "
+                         f"{sorted(part.sequences)}, expected only {name!r} (its folder name)")
+    seq = part.sequences[name]
+    if seq.id in by_id:
+      raise DatasetError(f"{os.path.join(root, name, MANIFEST_NAME)}: sequence id {seq.id} is "
+                         f"also the id of sequence {by_id[seq.id]!r} in {root}")
+    by_id[seq.id] = name
+    sequences[name] = seq
+    merged["shards"] += [dict(s, file=f"{name}/{s['file']}") for s in part.manifest["shards"]]
+    merged["sequences"] += part.manifest["sequences"]
+  merged["content_hash"] = content_hash(merged)
+  return DatasetInfo(root=os.path.abspath(root), manifest=merged, sequences=sequences)
+
+
+def _read_folder(root: str) -> DatasetInfo:
+  path = os.path.join(root, MANIFEST_NAME)
   try:
     with open(path) as f:
       manifest = json.load(f)

@@ -8,6 +8,7 @@ every process runs the same loop on its own slice of the batch.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -19,6 +20,7 @@ import numpy as np
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import io_utils
+from bevodom_jax.data import example_spec as spec
 from bevodom_jax.data import input_pipeline
 from bevodom_jax.train import checkpoint as checkpoint_lib
 from bevodom_jax.train import distributed
@@ -33,11 +35,17 @@ class NonFiniteError(FloatingPointError):
   """Loss or gradients became NaN/inf; the message names the step."""
 
 
-def _manifest_hash(tfrecord_root: str) -> str:
-  path = os.path.join(tfrecord_root, "manifest.json") if tfrecord_root else ""
-  if not path or not os.path.exists(path):
+def _manifest_hash(tfrecord_root: str, sequences: tuple[str, ...]) -> str:
+  """Hash of the dataset's manifest, or of a per-sequence cache's manifests of `sequences`."""
+  if not tfrecord_root:
     return ""
-  return io_utils.sha256_file(path)[:16]
+  path = os.path.join(tfrecord_root, spec.MANIFEST_NAME)
+  if os.path.exists(path):
+    return io_utils.sha256_file(path)[:16]
+  paths = [os.path.join(tfrecord_root, s, spec.MANIFEST_NAME) for s in sequences]
+  if not paths or not all(os.path.exists(p) for p in paths):
+    return ""
+  return hashlib.sha256("".join(io_utils.sha256_file(p) for p in paths).encode()).hexdigest()[:16]
 
 
 def _default_train_iter_factory(
@@ -100,7 +108,7 @@ def train_and_evaluate(
   writer = writer_lib.MetricWriter(workdir, enabled=is_main)
   ckpt = checkpoint_lib.Checkpointer(os.path.join(workdir, "checkpoints"),
                                      save_every=tc.checkpoint_every, keep=tc.keep_checkpoints)
-  manifest_hash = _manifest_hash(cfg.data.tfrecord_root)
+  manifest_hash = _manifest_hash(cfg.data.tfrecord_root, cfg.data.train_sequences)
   init_rng, dropout_rng = train_lib.init_rngs(tc.seed)
 
   restored = ckpt.restore_latest(train_lib.abstract_train_state(cfg, mesh), config_dict)
