@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bevodom_jax import config as config_lib
+from bevodom_jax import geometry
 from bevodom_jax import poses as poses_lib
 from bevodom_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
 from bevodom_jax.eval import export as export_lib
@@ -90,13 +91,11 @@ def network_input(image: np.ndarray, K: np.ndarray, image_hw: tuple[int, int],
   if (top_frac, bottom_frac) != (0.0, 1.0):
     top, bottom = int(np.round(top_frac * h0)), int(np.round(bottom_frac * h0))
     image, h0 = image[top:bottom], bottom - top
-    K0 = K0.copy()
-    K0[1, 2] -= top
+    K0 = geometry.crop_intrinsics(K0, 0.0, float(top))
   if (h0, w0) != (h, w):
     image = resize_bilinear(image, (h, w))
-  sx, sy = w / w0, h / h0
-  S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-  return np.ascontiguousarray(image), (S @ K0).astype(np.float32)
+  K_net = geometry.resize_intrinsics(K0, (h0, w0), (h, w))
+  return np.ascontiguousarray(image), K_net.astype(np.float32)
 
 
 def normalize_image(image: np.ndarray) -> np.ndarray:
