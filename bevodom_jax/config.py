@@ -45,6 +45,9 @@ class DataConfig:
   # Training pairs: (i, j) with GT ego distance in [min, max] metres.
   pair_min_dist_m: float = 0.0
   pair_max_dist_m: float = 3.0
+  # Partners at most this many frames apart as well (0: no limit; e.g. 6 keeps a stopped car's
+  # pairs to its neighbours instead of every frame of the stop).
+  pair_max_frames: int = 0
   # "both": j before or after i (the authors' "_bi" lists); "forward": j after i only, the
   # direction of the test pairs (CPU presets: the sign of the motion need not be learned first).
   pair_direction: str = "both"
@@ -71,6 +74,11 @@ class EncoderConfig:
   backbone: str = "resnet50"
   # Stem of the compact encoder: "patch4" (4 x 4 patches, one dense layer) or "conv5".
   compact_stem: str = "patch4"
+  # Compact encoder: its 1x1 head emits `lift_rows` sub-rows per stride-8 feature row (depth to
+  # space), so the lift sees rows 8 / lift_rows pixels apart while the blocks stay at stride 8.
+  # Ground points of a forward motion only line up between frames when the lifted rows are dense
+  # enough on the road (DESIGN.md "Learning on CPU"). 1: off.
+  lift_rows: int = 1
   # Width of the first ResNet stage (64 in torchvision); smaller for CPU presets.
   base_width: int = 64
   # Channels of each of the 4 FPN levels; concatenated -> 4 x fpn_channels at the output stride.
@@ -84,6 +92,19 @@ class EncoderConfig:
   dcn: str = "deformable"
   dcn_groups: int = 4
   use_camera_se: bool = True
+  # ImageNet weights for the ResNet backbone (docs/pretrained.md): a folder written by
+  # `python -m bevodom_jax.pretrained convert`, or the torchvision .pth / timm .safetensors file
+  # itself (converted on first use into the run cache). Empty: random init.
+  pretrained: str = ""
+  # The backbone's BatchNorm uses its running statistics in training too and never updates them
+  # (mmdet `norm_eval`); its scale and bias still train. Models trained at small batches keep
+  # the ImageNet statistics this way.
+  freeze_bn: bool = False
+
+  @property
+  def lift_stride(self) -> tuple[int, int]:
+    """(row, column) stride of the feature map that is lifted (finer rows with `lift_rows`)."""
+    return self.output_stride // self.lift_rows, self.output_stride
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +114,11 @@ class LSSConfig:
   depth_min_m: float = 2.0
   depth_max_m: float = 58.0
   depth_step_m: float = 0.5
+  # "linear": bins depth_min_m + depth_step_m * k (paper); "log": `depth_log_bins` bins spaced
+  # geometrically from depth_min_m to depth_max_m (each ~the same fraction of its depth, as the
+  # image's own depth resolution falls with distance; DESIGN.md "Learning on CPU").
+  depth_spacing: str = "linear"
+  depth_log_bins: int = 32
   context_channels: int = 80  # C_B
   # Full BEV grid, ego frame (x forward, y left): cell (i, j) covers
   # [grid_min_x + i * cell, +cell) x [grid_min_y + j * cell, +cell).
@@ -119,6 +145,8 @@ class LSSConfig:
 
   @property
   def num_depth_bins(self) -> int:
+    if self.depth_spacing == "log":
+      return self.depth_log_bins
     return int(round((self.depth_max_m - self.depth_min_m) / self.depth_step_m))
 
 
@@ -132,8 +160,9 @@ class CorrelationConfig:
   normalize: bool = True
   # Channels of one 3x3 conv + norm applied to each BEV map before correlating; 0: none (paper).
   bev_conv_channels: int = 0
-  # Per-cell feature normalisation before correlating: "none" (paper), "l2" (cosine correlation;
-  # cells with no feature stay 0).
+  # Per-cell feature normalisation before correlating: "none" (paper), "l2" (cosine correlation),
+  # "centre" (per channel minus its mean over the occupied cells; cells no frustum point reached
+  # set to 0, also after a BEV conv), "centre_l2" (centre, then l2).
   feature_norm: str = "none"
 
 
@@ -225,6 +254,9 @@ class TrainConfig:
   # Train/eval step form (bevodom_jax/train/step.py): "shard_map" (per-device body, explicit pmean;
   # only all-reduce collectives) or "jit" (GSPMD partitions the global-batch body).
   step_form: str = "shard_map"
+  # The backbone's params get zero updates for the first N steps (BEV-ODOM2 holds its pretrained
+  # parts for 2,000); Adam's moments see its gradients meanwhile. 0: off.
+  freeze_backbone_steps: int = 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -98,35 +98,45 @@ def crop_intrinsics(K: Any, x0: float, y0: float):
 # Frustum and points.
 
 
-def feature_hw(image_hw: tuple[int, int], stride: int) -> tuple[int, int]:
-  """Feature-map size of a 'SAME'-padded network of this stride: (ceil(H / s), ceil(W / s))."""
+def stride_hw(stride: int | tuple[int, int]) -> tuple[int, int]:
+  """(row stride, column stride) of a feature map: `s` or `(s_rows, s_cols)` (the compact
+  encoder's sub-row lift, `model.encoder.lift_rows`, has a finer row stride)."""
+  rows, cols = (stride, stride) if isinstance(stride, int) else tuple(stride)
+  if rows <= 0 or cols <= 0:
+    raise ValueError(f"feature stride: expected positive (rows, cols), got {stride}")
+  return rows, cols
+
+
+def feature_hw(image_hw: tuple[int, int], stride: int | tuple[int, int]) -> tuple[int, int]:
+  """Feature-map size of a 'SAME'-padded network of this stride: (ceil(H / s_r), ceil(W / s_c))."""
   height, width = image_hw
-  return -(-height // stride), -(-width // stride)
+  rows, cols = stride_hw(stride)
+  return -(-height // rows), -(-width // cols)
 
 
-def frustum(image_hw: tuple[int, int], stride: int, depth_bins: Any) -> jax.Array:
+def frustum(image_hw: tuple[int, int], stride: int | tuple[int, int], depth_bins: Any) -> jax.Array:
   """Frustum rays of a feature map: f32[D, h, w, 3] of (u, v, z-depth).
 
-  Feature cell (i, j) looks through its receptive-field centre u = stride j + (stride - 1) / 2,
-  v = stride i + (stride - 1) / 2 (pixel centres at integers). h = ceil(H / stride) (the 'SAME'
-  padding of the encoder); when H is not divisible the last row's centre may lie up to
-  (stride - 1) / 2 pixels below the image, where the encoder saw padding.
+  Feature cell (i, j) looks through its receptive-field centre u = s_c j + (s_c - 1) / 2,
+  v = s_r i + (s_r - 1) / 2 (pixel centres at integers; s_r = s_c = stride for an int). h =
+  ceil(H / s_r) (the 'SAME' padding of the encoder); when H is not divisible the last row's
+  centre may lie up to (s_r - 1) / 2 pixels below the image, where the encoder saw padding.
 
   Args:
     image_hw: (H, W) of the network input (static).
-    stride: feature stride (static).
+    stride: feature stride, int or (rows, cols) (static).
     depth_bins: f32[D] z-depths (along the optical axis, not ray length) in metres.
   """
-  if stride <= 0 or min(image_hw) <= 0:
-    raise ValueError(f"geometry.frustum: need positive image_hw and stride, got {image_hw}, {stride}")
+  if min(image_hw) <= 0:
+    raise ValueError(f"geometry.frustum: need positive image_hw, got {image_hw}")
+  stride_rows, stride_cols = stride_hw(stride)
   depth_bins = jnp.asarray(depth_bins, jnp.float32)
   if depth_bins.ndim != 1:
     raise ValueError(f"geometry.frustum: depth_bins must be f32[D], got shape {depth_bins.shape}")
   h, w = feature_hw(image_hw, stride)
   num_depths = depth_bins.shape[0]
-  centre = (stride - 1) / 2.0
-  u = stride * jnp.arange(w, dtype=jnp.float32) + centre  # [w]
-  v = stride * jnp.arange(h, dtype=jnp.float32) + centre  # [h]
+  u = stride_cols * jnp.arange(w, dtype=jnp.float32) + (stride_cols - 1) / 2.0  # [w]
+  v = stride_rows * jnp.arange(h, dtype=jnp.float32) + (stride_rows - 1) / 2.0  # [h]
   shape = (num_depths, h, w)
   return jnp.stack([jnp.broadcast_to(u[None, None, :], shape),
                     jnp.broadcast_to(v[None, :, None], shape),

@@ -38,9 +38,22 @@ from bevodom_jax import geometry
 SPLATS = ("matmul", "segment_sum", "scatter_add", "cumsum", "columns")
 
 
+DEPTH_SPACINGS = ("linear", "log")
+
+
 def depth_bins(lss_cfg) -> jax.Array:
-  """f32[D] z-depths depth_min_m + depth_step_m * arange(D), D = lss_cfg.num_depth_bins."""
+  """f32[D] z-depths, D = lss_cfg.num_depth_bins: depth_min_m + depth_step_m * arange(D)
+  ("linear"), or depth_min_m * (depth_max_m / depth_min_m) ** (arange(D) / (D - 1)) ("log")."""
   num = lss_cfg.num_depth_bins
+  if lss_cfg.depth_spacing not in DEPTH_SPACINGS:
+    raise ValueError(f"model.lss.depth_spacing: expected one of {DEPTH_SPACINGS}, got "
+                     f"{lss_cfg.depth_spacing!r}")
+  if lss_cfg.depth_spacing == "log":
+    if num < 2 or not 0 < lss_cfg.depth_min_m < lss_cfg.depth_max_m:
+      raise ValueError(f"model.lss: log depth bins need depth_log_bins >= 2 and 0 < depth_min_m < "
+                       f"depth_max_m, got {num}, {lss_cfg.depth_min_m}, {lss_cfg.depth_max_m}")
+    ratio = lss_cfg.depth_max_m / lss_cfg.depth_min_m
+    return lss_cfg.depth_min_m * ratio ** (jnp.arange(num, dtype=jnp.float32) / (num - 1))
   if num <= 0:
     raise ValueError(f"LSSConfig: depth_min_m={lss_cfg.depth_min_m}, depth_max_m="
                      f"{lss_cfg.depth_max_m}, depth_step_m={lss_cfg.depth_step_m} give no depth bins")
@@ -108,7 +121,7 @@ def crop_cell_centres(lss_cfg) -> tuple[jax.Array, jax.Array]:
   return tuple(jnp.meshgrid(px, py, indexing="ij"))
 
 
-def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int], stride: int,
+def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int], stride: int | tuple[int, int],
                  lss_cfg, halo: int = 0) -> jax.Array:
   """Cell of every frustum point in the (halo-widened) crop window.
 
@@ -141,7 +154,7 @@ DEPTH_PRIORS = ("none", "ground")
 
 
 def ground_depth_prior(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int],
-                       stride: int, lss_cfg) -> jax.Array | None:
+                       stride: int | tuple[int, int], lss_cfg) -> jax.Array | None:
   """Log-prior over the depth bins from the ground plane (`lss_cfg.depth_prior`), or None.
 
   "ground": feature cell (i, j) whose centre ray meets the plane z_ego = ground_z_m at a z-depth
@@ -174,7 +187,7 @@ def ground_depth_prior(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[i
 
 
 def depth_distribution(depth_logits: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
-                       image_hw: tuple[int, int], stride: int, lss_cfg) -> jax.Array:
+                       image_hw: tuple[int, int], stride: int | tuple[int, int], lss_cfg) -> jax.Array:
   """f32[B, h, w, D] softmax over the depth bins of the logits plus `ground_depth_prior`."""
   depth_logits = depth_logits.astype(jnp.float32)
   prior = ground_depth_prior(K, cam_to_ego, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg)
@@ -320,7 +333,7 @@ def _splat_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
 
 
 def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
-               image_hw: tuple[int, int], stride: int, lss_cfg, halo: int = 0) -> jax.Array:
+               image_hw: tuple[int, int], stride: int | tuple[int, int], lss_cfg, halo: int = 0) -> jax.Array:
   """BEV of the crop: sum over frustum points in a cell of depth_probs[d] * context.
 
   Args:

@@ -53,6 +53,16 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "pairs-both": ("data.pair_direction=both",),
     "flow-fit": ("model.decoder.readout=flow_fit",),
     "mlp": ("model.decoder.readout=mlp",),
+    # The from-scratch prototype of issue 10 on top of the compact preset: conv stem, 32 log-spaced
+    # depth bins over 2-40 m, no prior, pose loss only, uniform pairs up to 6 frames apart,
+    # zero-padded correlation.
+    "prototype": ("model.encoder.compact_stem=conv5", "model.lss.depth_spacing=log",
+                  "model.lss.depth_log_bins=32", "model.lss.depth_max_m=40",
+                  "model.lss.depth_prior=none", "loss.flow_weight=0", "data.rotation_prob=0",
+                  "data.pair_max_frames=6", "model.correlation.halo=false"),
+    "uniform-pairs": ("data.rotation_prob=0", "data.pair_max_frames=6"),
+    "log-bins": ("model.lss.depth_spacing=log", "model.lss.depth_log_bins=32",
+                 "model.lss.depth_max_m=40"),
 }
 
 

@@ -97,16 +97,28 @@ def test_crop_intrinsics_shifts_principal_point():
 
 
 @pytest.mark.parametrize("image_hw,stride", [((32, 64), 8), ((376, 1241), 16), ((30, 50), 4),
-                                             ((5, 7), 1), ((17, 9), 16)])
+                                             ((5, 7), 1), ((17, 9), 16), ((32, 64), (2, 8)),
+                                             ((96, 320), (4, 8))])
 def test_frustum_matches_twin(image_hw, stride):
   bins = np.array([2.0, 2.5, 7.25])
   fn = jax.jit(geometry.frustum, static_argnums=(0, 1))
   got = np.asarray(fn(image_hw, stride, jnp.asarray(bins, jnp.float32)))
   want = ref.frustum(image_hw, stride, bins)
-  h, w = math.ceil(image_hw[0] / stride), math.ceil(image_hw[1] / stride)
+  rows, cols = (stride, stride) if isinstance(stride, int) else stride
+  h, w = math.ceil(image_hw[0] / rows), math.ceil(image_hw[1] / cols)
   assert got.shape == want.shape == (3, h, w, 3)
   assert geometry.feature_hw(image_hw, stride) == (h, w)
   np.testing.assert_array_equal(got, want.astype(np.float32))  # exact: multiples of 0.5
+
+
+def test_frustum_row_stride_hand_values():
+  """Rows 2 px apart, columns 8 px apart: centres (8 j + 3.5, 2 i + 0.5)."""
+  f = np.asarray(geometry.frustum((8, 16), (2, 8), np.array([3.0])))
+  assert f.shape == (1, 4, 2, 3)
+  np.testing.assert_array_equal(f[0, :, 0, 1], [0.5, 2.5, 4.5, 6.5])
+  np.testing.assert_array_equal(f[0, 0, :, 0], [3.5, 11.5])
+  with pytest.raises(ValueError, match="stride"):
+    geometry.frustum((8, 16), (0, 8), np.array([3.0]))
 
 
 def test_frustum_not_divisible_uses_ceil():

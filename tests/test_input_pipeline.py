@@ -124,23 +124,26 @@ def test_native_size_images_are_bit_exact(dataset):
                              rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("direction", ["both", "forward"])
-def test_pair_candidates_match_data_prep_pairs(dataset, direction):
+@pytest.mark.parametrize("direction,max_frames", [("both", 0), ("forward", 0), ("forward", 2)])
+def test_pair_candidates_match_data_prep_pairs(dataset, direction, max_frames):
   _, out, _ = dataset
   info = spec.read_manifest(out)
-  data = dataclasses.replace(DATA, pair_min_dist_m=0.5, pair_direction=direction)
+  data = dataclasses.replace(DATA, pair_min_dist_m=0.5, pair_direction=direction,
+                             pair_max_frames=max_frames)
   for name in SEQS:
     p3 = info.sequence(name).ego_poses_3dof
     near, rot = ip.pair_candidates(p3, data)
     ref_near, ref_rot = pairs.train_pair_candidates(
         p3, min_dist=data.pair_min_dist_m, max_dist=data.pair_max_dist_m,
         rot_min_deg=data.rotation_min_deg, rot_max_deg=data.rotation_max_deg,
-        forward_only=direction == "forward")
+        forward_only=direction == "forward", max_gap=max_frames or None)
     if direction == "forward":
       assert all((np.flatnonzero(r) > i).all() for i, r in enumerate(near))
+    if max_frames:
+      assert all((np.flatnonzero(r) - i <= max_frames).all() for i, r in enumerate(near))
     assert [list(np.flatnonzero(r)) for r in near] == [list(r) for r in ref_near]
     assert [list(np.flatnonzero(r)) for r in rot] == [list(r) for r in ref_rot]
-    assert rot.any()  # the fixture has turns inside the yaw band
+    assert rot.any() or max_frames  # the fixture has turns inside the yaw band (not in 2 frames)
 
 
 def test_pair_candidates_band_edges():

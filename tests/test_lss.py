@@ -43,6 +43,18 @@ def test_depth_bins_match_twin_and_paper():
     lss.depth_bins(dataclasses.replace(cfg, depth_max_m=2.0))
 
 
+def test_log_depth_bins_match_twin_and_hand_values():
+  cfg = dataclasses.replace(config_lib.LSSConfig(), depth_spacing="log", depth_min_m=2.0,
+                            depth_max_m=32.0, depth_log_bins=5)
+  bins = np.asarray(jax.jit(lss.depth_bins, static_argnums=0)(cfg))
+  assert cfg.num_depth_bins == 5
+  np.testing.assert_allclose(bins, [2.0, 4.0, 8.0, 16.0, 32.0], rtol=1e-6)  # ratio 2 per bin
+  np.testing.assert_allclose(bins, ref.depth_bins(cfg), rtol=1e-6)
+  for bad in (dict(depth_log_bins=1), dict(depth_min_m=0.0), dict(depth_spacing="cubic")):
+    with pytest.raises(ValueError, match="depth_log_bins|depth_spacing"):
+      lss.depth_bins(dataclasses.replace(cfg, **bad))
+
+
 def test_voxel_pool_edges_match_twin_and_hand_values():
   # (x, y, z, expected cell or None): borders on both sides, negative coordinates where floor
   # differs from trunc, z at its bounds.
@@ -139,6 +151,27 @@ def test_lift_splat_small_matches_twin(splat, halo):
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   if halo:
     assert not got[:, -halo:].any()  # window rows beyond the full grid (x cells 16, 17)
+
+
+@pytest.mark.parametrize("splat", ["columns", "segment_sum"])
+def test_lift_splat_row_stride_matches_twin(splat):
+  """A finer row stride (the compact encoder's sub-row lift): (2, 4) on the small camera."""
+  cfg = dataclasses.replace(_SMALL, splat=splat)
+  K, cam_to_ego = _small_cameras()
+  stride = (_SMALL_STRIDE // 2, _SMALL_STRIDE)
+  rng = np.random.default_rng(5)
+  probs, context = _inputs(rng, 2, 8, 8, cfg.num_depth_bins, 3)  # twice the rows
+  got = np.asarray(_lift_splat_jit(cfg, _SMALL_HW, stride, 1)(probs, context, K, cam_to_ego))
+  want, closest = ref.lift_splat(probs, context, K, cam_to_ego, _SMALL_HW, stride, cfg, 1)
+  assert closest > 1e-4
+  assert np.count_nonzero(np.abs(want).sum(-1)) > 20
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  prior = jax.jit(functools.partial(lss.ground_depth_prior, image_hw=_SMALL_HW, stride=stride,
+                                    lss_cfg=_GROUND))(K, cam_to_ego)
+  assert prior.shape == (2, 8, 8, _GROUND.num_depth_bins)
+  for b in range(2):
+    np.testing.assert_allclose(np.asarray(prior[b]), ref.ground_depth_prior(
+        K[b], cam_to_ego[b], _SMALL_HW, stride, _GROUND), rtol=1e-4, atol=1e-4)
 
 
 def test_lift_splat_realistic_matmul_equals_segment_sum_equals_twin():

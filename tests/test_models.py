@@ -435,6 +435,54 @@ def test_cpu_compact_model_shapes_and_groupnorm_is_per_example():
   assert not np.allclose(np.asarray(pose2["xy"][1]), np.asarray(pose["xy"][1]))
 
 
+def test_compact_sub_row_head_is_depth_to_space():
+  """lift_rows = k: output row k i + s is the head's s-th channel block at feature row i, and the
+  context adds the linear embedding of the (8 / k) x 8 pixel patch of that row (loops over rows,
+  columns, sub-rows and patch pixels against the captured block3 output and the kernels)."""
+  from bevodom_jax.models.compact import CompactEncoder
+  k, depth, ctx = 4, 5, 3
+  enc = CompactEncoder(8, depth, ctx, "group", lift_rows=k)
+  images = np.random.default_rng(1).normal(size=(1, 32, 48, 3)).astype(np.float32)
+  variables = enc.init(jax.random.key(0), images, train=False)
+  (logits, context), state = enc.apply(variables, images, train=False,
+                                       capture_intermediates=True)
+  assert logits.shape == (1, 4 * k, 6, depth) and context.shape == (1, 4 * k, 6, ctx)
+  x = np.asarray(state["intermediates"]["block3"]["__call__"][0])[0]  # [4, 6, 16]
+  head = variables["params"]["head"]
+  W, b = np.asarray(head["kernel"])[0, 0], np.asarray(head["bias"])  # [16, k (D + C)]
+  Wf = np.asarray(variables["params"]["fine_patch"]["kernel"])  # [(8 / k) 8 3, C]
+  bf = np.asarray(variables["params"]["fine_patch"]["bias"])
+  out = np.concatenate([np.asarray(logits), np.asarray(context)], -1)[0]
+  rows = 8 // k
+  for i in range(x.shape[0]):
+    for j in range(x.shape[1]):
+      for sub in range(k):
+        want = x[i, j] @ W[:, sub * (depth + ctx):(sub + 1) * (depth + ctx)] + b[
+            sub * (depth + ctx):(sub + 1) * (depth + ctx)]
+        patch = [images[0, rows * (k * i + sub) + a, 8 * j + c, ch]
+                 for a in range(rows) for c in range(8) for ch in range(3)]
+        want[depth:] += np.asarray(patch) @ Wf + bf
+        np.testing.assert_allclose(out[k * i + sub, j], want, rtol=1e-4, atol=1e-4)
+
+
+def test_cpu_model_with_sub_rows_lifts_finer_rows():
+  cfg = kitti_configs.get_config("cpu")
+  cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder=dataclasses.replace(
+      cfg.model.encoder, lift_rows=4)))
+  model = models.build_model(cfg.model)
+  height, width = 64, 96
+  K, cam_to_ego = _camera(1, (height, width))
+  images = np.random.default_rng(0).normal(size=(1, 2, height, width, 3)).astype(np.float32)
+  variables = model.init({"params": jax.random.key(0)}, images, K, cam_to_ego, train=False)
+  _, aux = jax.jit(functools.partial(model.apply, train=False))(variables, images, K, cam_to_ego)
+  assert aux["depth_probs"].shape == (1, 2, height // 2, width // 8, cfg.model.lss.num_depth_bins)
+  with pytest.raises(ValueError, match="lift_rows"):
+    bad = dataclasses.replace(cfg.model, encoder=dataclasses.replace(cfg.model.encoder,
+                                                                      lift_rows=3))
+    models.build_model(bad).init({"params": jax.random.key(0)}, images, K, cam_to_ego,
+                                 train=False)
+
+
 def test_l2_feature_norm_gives_cosine_correlation():
   cfg = kitti_configs.get_config("smoke")
   m = cfg.model
@@ -449,3 +497,32 @@ def test_l2_feature_norm_gives_cosine_correlation():
   norms = np.linalg.norm(np.asarray(aux["bev"]), axis=-1)
   assert np.all((np.abs(norms - 1) < 1e-4) | (norms == 0)) and np.any(norms > 0)
   assert np.abs(np.asarray(aux["corr"])).max() <= 1 + 1e-4
+
+
+@pytest.mark.parametrize("norm", ["centre", "centre_l2"])
+def test_centred_bev_is_zero_mean_where_occupied_and_zero_elsewhere(norm):
+  """With a BEV conv (which fills empty cells in), centring still leaves the cells no frustum
+  point reached at exactly 0 and each channel's mean over the occupied cells at 0."""
+  cfg = kitti_configs.get_config("smoke")
+  m = cfg.model
+  mcfg = dataclasses.replace(m, correlation=dataclasses.replace(
+      m.correlation, feature_norm=norm, bev_conv_channels=6))
+  model = models.build_model(mcfg)
+  height, width = cfg.data.image_hw
+  K, cam_to_ego = _camera(1, (height, width))
+  images = np.random.default_rng(1).normal(size=(1, 2, height, width, 3)).astype(np.float32)
+  variables = model.init({"params": jax.random.key(0)}, images, K, cam_to_ego, train=False)
+  _, aux = model.apply(variables, images, K, cam_to_ego, train=False)
+  probs, context = (aux[k].reshape(-1, *aux[k].shape[2:]) for k in ("depth_probs", "context"))
+  bev, occupied = model.apply(variables, probs, context, np.repeat(K, 2, 0),
+                              np.repeat(cam_to_ego, 2, 0), image_hw=(height, width), train=False,
+                              method=model.to_bev)
+  np.testing.assert_array_equal(np.asarray(bev), np.asarray(aux["bev"]).reshape(bev.shape))
+  bev, occupied = np.asarray(bev)[0], np.asarray(occupied)[0, ..., 0] > 0
+  assert 0.05 < occupied.mean() < 0.95
+  assert not bev[~occupied].any()
+  if norm == "centre":
+    np.testing.assert_allclose(bev[occupied].mean(0), 0.0, atol=1e-5)
+    assert bev[occupied].std() > 1e-3
+  else:
+    np.testing.assert_allclose(np.linalg.norm(bev[occupied], axis=-1), 1.0, atol=1e-4)

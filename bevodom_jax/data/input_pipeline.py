@@ -113,8 +113,8 @@ PAIR_DIRECTIONS = ("both", "forward")
 def pair_candidates(poses_3dof: np.ndarray, data_cfg: DataConfig) -> tuple[np.ndarray, np.ndarray]:
   """Candidate partners among frames `f64[n, 3]` (x, y, yaw): `near, rot bool[n, n]` (row i).
 
-  near: j != i (j > i for `pair_direction="forward"`) with planar distance in
-  [pair_min_dist_m, pair_max_dist_m];
+  near: j != i (j > i for `pair_direction="forward"`; |j - i| <= pair_max_frames when set) with
+  planar distance in [pair_min_dist_m, pair_max_dist_m];
   rot: the same partners within pair_max_dist_m (min ignored) with |wrap(yaw_j - yaw_i)| in
   [rotation_min_deg, rotation_max_deg]. Same rule as the NumPy twin
   `bevodom_jax.reference.pairs.train_pair_candidates`.
@@ -126,6 +126,11 @@ def pair_candidates(poses_3dof: np.ndarray, data_cfg: DataConfig) -> tuple[np.nd
                      f"{data_cfg.pair_direction!r}")
   i, j = np.arange(len(p))[:, None], np.arange(len(p))[None, :]
   allowed = j > i if data_cfg.pair_direction == "forward" else j != i
+  if data_cfg.pair_max_frames < 0:
+    raise ValueError(f"data.pair_max_frames: expected >= 0 (0: no limit), got "
+                     f"{data_cfg.pair_max_frames}")
+  if data_cfg.pair_max_frames:
+    allowed &= np.abs(j - i) <= data_cfg.pair_max_frames
   within = allowed & (dist <= data_cfg.pair_max_dist_m)
   near = within & (dist >= data_cfg.pair_min_dist_m)
   dyaw = np.abs(poses.wrap_yaw(p[None, :, 2] - p[:, None, 2]))  # [i, j] rad

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
+from bevodom_jax import geometry
 from bevodom_jax import lss
 from bevodom_jax.models.compact import OUTPUT_STRIDE as COMPACT_STRIDE
 from bevodom_jax.models.compact import CompactEncoder
@@ -37,7 +38,7 @@ from bevodom_jax.models.pose_decoder import PoseDecoder
 from bevodom_jax.models.resnet import ResNet, conv, norm_layer
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-FEATURE_NORMS = ("none", "l2")
+FEATURE_NORMS = ("none", "l2", "centre", "centre_l2")
 READOUTS = ("mlp", "flow_fit")
 L2_EPS = 1e-6
 
@@ -136,17 +137,29 @@ class ImageEncoder(nn.Module):
     image_hw = (height, width)
     K, cam_to_ego = K.astype(jnp.float32), cam_to_ego.astype(jnp.float32)
     if enc.backbone == "compact":
+      if enc.freeze_bn or enc.pretrained:
+        raise ValueError("model.encoder.freeze_bn / pretrained: need a ResNet backbone "
+                         "(model.encoder.backbone=compact has none)")
       if enc.output_stride != COMPACT_STRIDE:
         raise ValueError(f"model.encoder.output_stride: the compact encoder has stride "
                          f"{COMPACT_STRIDE}, got {enc.output_stride}")
+      if (enc.lift_rows < 1 or COMPACT_STRIDE % enc.lift_rows
+          or (enc.lift_rows > 1 and height % COMPACT_STRIDE)):  # sub-rows must tile the image
+        raise ValueError(f"model.encoder.lift_rows: expected a divisor of {COMPACT_STRIDE} (and "
+                         f"an image height divisible by {COMPACT_STRIDE}), got {enc.lift_rows} "
+                         f"at height {height}")
       encoder = CompactEncoder(enc.base_width, cfg.lss.num_depth_bins, cfg.lss.context_channels,
-                               cfg.norm, enc.compact_stem, dtype=dtype, bn_axis_name=bn_axis,
-                               name="encoder")
+                               cfg.norm, enc.compact_stem, lift_rows=enc.lift_rows, dtype=dtype,
+                               bn_axis_name=bn_axis, name="encoder")
       depth_logits, context = encoder(frames.astype(dtype), train=train)
     else:
+      if enc.lift_rows != 1:
+        raise ValueError("model.encoder.lift_rows: only the compact encoder has sub-row heads")
       backbone = ResNet(enc.backbone, enc.base_width, dtype=dtype, bn_axis_name=bn_axis,
                         name="backbone")
-      levels = backbone(frames.astype(dtype), train=train)  # C2..C5
+      # freeze_bn: the trunk's BN reads (and keeps) its running statistics; `train` only
+      # switches BN in the ResNet, so its scale and bias still get gradients.
+      levels = backbone(frames.astype(dtype), train=train and not enc.freeze_bn)  # C2..C5
       neck = SecondFPN(image_hw, enc.fpn_channels, enc.output_stride, dtype=dtype,
                        bn_axis_name=bn_axis, name="neck")
       features = neck(levels, train=train)  # [N, h, w, 4 F]
@@ -156,8 +169,8 @@ class ImageEncoder(nn.Module):
           enc.use_camera_se, dtype=dtype, bn_axis_name=bn_axis, name="depth_net")
       depth_logits, context = depth_net(features, K, cam_to_ego, train=train)
     depth_probs = lss.depth_distribution(depth_logits, K, cam_to_ego, image_hw=image_hw,
-                                         stride=enc.output_stride, lss_cfg=cfg.lss)  # [N,h,w,D]
-    feature_hw = (math.ceil(height / enc.output_stride), math.ceil(width / enc.output_stride))
+                                         stride=enc.lift_stride, lss_cfg=cfg.lss)  # [N,h,w,D]
+    feature_hw = geometry.feature_hw(image_hw, enc.lift_stride)
     if depth_probs.shape[1:3] != feature_hw:
       raise ValueError(f"BEVOdom: feature map {depth_probs.shape[1:3]} != ceil(image / stride) "
                        f"{feature_hw}")
@@ -188,14 +201,22 @@ class BEVEncoder(nn.Module):
     halo = corr_cfg.max_shift if corr_cfg.halo else 0
     bev = lss.lift_splat(depth_probs, context, K.astype(jnp.float32),
                          cam_to_ego.astype(jnp.float32), image_hw=tuple(image_hw),
-                         stride=cfg.encoder.output_stride, lss_cfg=cfg.lss, halo=halo)
+                         stride=cfg.encoder.lift_stride, lss_cfg=cfg.lss, halo=halo)
     # Cells that pooled any frustum point (before any BEV conv), for the flow loss's mask.
     occupied = jax.lax.stop_gradient(
         (jnp.sum(jnp.abs(bev.astype(jnp.float32)), -1, keepdims=True) > 0).astype(jnp.float32))
     if corr_cfg.bev_conv_channels:
       bev = conv_bev(bev.astype(dtype), corr_cfg.bev_conv_channels, cfg.norm, train,
                      dtype=dtype, bn_axis_name=self.bn_axis_name)
-    if corr_cfg.feature_norm == "l2":
+    if corr_cfg.feature_norm in ("centre", "centre_l2"):
+      # Zero-mean over the occupied cells and exactly 0 where no frustum point landed: the
+      # frustum's footprint is the same in both frames (it moves with the camera), so with
+      # non-zero means or filled-in empty cells it alone makes the zero shift score highest.
+      bev = bev.astype(jnp.float32) * occupied
+      mean = jnp.sum(bev, (1, 2), keepdims=True) / jnp.maximum(
+          jnp.sum(occupied, (1, 2), keepdims=True), 1.0)
+      bev = (bev - mean) * occupied
+    if corr_cfg.feature_norm in ("l2", "centre_l2"):
       # Cosine correlation: the cell's feature direction matters, not how many points it pooled.
       bev = bev.astype(jnp.float32)
       bev = bev / jnp.maximum(jnp.linalg.norm(bev, axis=-1, keepdims=True), L2_EPS)

@@ -11,19 +11,33 @@ from fractions import Fraction
 import numpy as np
 
 
+def strides(stride):
+  """(rows, cols) of an int stride or a (rows, cols) pair."""
+  if isinstance(stride, int):
+    return stride, stride
+  return stride[0], stride[1]
+
+
 def feature_hw(image_hw, stride):
-  return math.ceil(image_hw[0] / stride), math.ceil(image_hw[1] / stride)
+  rows, cols = strides(stride)
+  return math.ceil(image_hw[0] / rows), math.ceil(image_hw[1] / cols)
+
+
+def cell_centre(i, j, stride):
+  """(u, v) pixel centre that feature cell (row i, column j) looks through."""
+  rows, cols = strides(stride)
+  return cols * j + (cols - 1) / 2.0, rows * i + (rows - 1) / 2.0
 
 
 def frustum(image_hw, stride, depth_bins):
-  """f64[D, h, w, 3] of (u, v, d), u = stride j + (stride - 1) / 2, one loop per entry."""
+  """f64[D, h, w, 3] of (u, v, d), (u, v) = cell_centre(i, j, stride), one loop per entry."""
   h, w = feature_hw(image_hw, stride)
   depth_bins = [float(d) for d in np.asarray(depth_bins).ravel()]
   out = np.zeros((len(depth_bins), h, w, 3))
   for k, depth in enumerate(depth_bins):
     for i in range(h):
       for j in range(w):
-        out[k, i, j] = (stride * j + (stride - 1) / 2.0, stride * i + (stride - 1) / 2.0, depth)
+        out[k, i, j] = (*cell_centre(i, j, stride), depth)
   return out
 
 

@@ -28,6 +28,10 @@ def voxel_pool(points, features, grid_min, cell_size, grid_shape, z_range):
 
 
 def depth_bins(lss_cfg):
+  if lss_cfg.depth_spacing == "log":  # D depths, each the previous one times the same ratio
+    num = lss_cfg.depth_log_bins
+    ratio = (lss_cfg.depth_max_m / lss_cfg.depth_min_m) ** (1.0 / (num - 1))
+    return np.array([lss_cfg.depth_min_m * ratio ** k for k in range(num)])
   num = int(round((lss_cfg.depth_max_m - lss_cfg.depth_min_m) / lss_cfg.depth_step_m))
   return np.array([lss_cfg.depth_min_m + k * lss_cfg.depth_step_m for k in range(num)])
 
@@ -56,7 +60,7 @@ def lift_splat(depth_probs, context, K, cam_to_ego, image_hw, stride, lss_cfg, h
     for d in range(num_depths):
       for i in range(h):
         for j in range(w):
-          u, v = stride * j + (stride - 1) / 2.0, stride * i + (stride - 1) / 2.0
+          u, v = ref_geometry.cell_centre(i, j, stride)
           point_cam = bins[d] * (K_inv @ np.array([u, v, 1.0]))
           x, y, z = (T @ np.append(point_cam, 1.0))[:3]
           gaps = [g for g in ref_geometry.border_distance(x, y, lss_cfg.grid_min_m, lss_cfg.cell_m)
@@ -85,7 +89,7 @@ def ground_depth_prior(K, cam_to_ego, image_hw, stride, lss_cfg):
   out = np.zeros((h, w, len(bins)))
   for i in range(h):
     for j in range(w):
-      u, v = stride * j + (stride - 1) / 2.0, stride * i + (stride - 1) / 2.0
+      u, v = ref_geometry.cell_centre(i, j, stride)
       start = ref_geometry.camera_to_ego_point(ref_geometry.unproject_point(u, v, 0.0, K),
                                                cam_to_ego)
       end = ref_geometry.camera_to_ego_point(ref_geometry.unproject_point(u, v, 1.0, K),

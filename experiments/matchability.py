@@ -1,0 +1,140 @@
+"""`python -m experiments.matchability`: can the BEV correlation see the motion at all?
+
+No training. Hand-made texture features (high-passed intensity and its x / y gradients) of each
+frame are averaged over the cells of a feature map of the given (row, column) stride, lifted with
+the ground-plane depth (the model's `lss.ground_depth_prior`, sharpened) through the model's own
+`lss.lift_splat`, made zero-mean over the occupied BEV cells and correlated with the model's
+correlation op. For each pair (t, t + frame_step) the shift with the largest correlation summed
+over the cells whose whole window is occupied is compared with the mean GT shift of those cells
+(`losses.flow_targets`, the flow loss's targets). Printed per stride: the mean |argmax - GT| in
+cells (x forward, y left) beside the error of always guessing the mean shift.
+
+On the default world at 96 x 320 (DESIGN.md, "Learning on CPU"): the argmax misses by more than
+the mean guess at row stride 8 and 4 and follows the motion at row stride 2, i.e. the lifted rows
+must be ~2 input pixels apart before forward motion shows up in the BEV at 0.8 m cells.
+
+  python -m experiments.matchability --sequence 07 --row-strides 8,4,2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+import bevodom_jax  # noqa: F401  (XLA flags before JAX starts)
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bevodom_jax import correlation as correlation_lib
+from bevodom_jax import geometry
+from bevodom_jax import lss
+from bevodom_jax.train import losses
+from data_prep import kitti_layout
+from data_prep import synthetic
+from experiments.configs import kitti as presets
+
+
+def texture_features(rgb: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+  """f32[H, W, 3]: intensity minus its Gaussian blur (sigma 3 px), Sobel x and y."""
+  gray = cv2.cvtColor(cv2.resize(rgb, image_hw[::-1], interpolation=cv2.INTER_AREA),
+                      cv2.COLOR_RGB2GRAY).astype(np.float32)
+  return np.stack([gray - cv2.GaussianBlur(gray, (0, 0), 3), cv2.Sobel(gray, cv2.CV_32F, 1, 0),
+                   cv2.Sobel(gray, cv2.CV_32F, 0, 1)], -1)
+
+
+def pair_shift_errors(seq, lss_cfg, image_hw: tuple[int, int], stride: tuple[int, int],
+                      max_shift: int, frame_step: int, every: int,
+                      centre: bool = True) -> np.ndarray:
+  """f64[P, 3]: per pair (argmax dx - GT dx, argmax dy - GT dy, GT dx), cells. `centre=False`
+  correlates the map minus its mean over all cells (empty ones then hold -mean)."""
+  height, width = image_hw
+  K = np.asarray(geometry.resize_intrinsics(seq.K.astype(np.float32), seq.image_size[::-1],
+                                            image_hw))[None]
+  cam_to_ego = np.asarray(seq.cam_to_ego, np.float32)[None]
+  h, w = geometry.feature_hw(image_hw, stride)
+  if height % h or width % w:
+    raise SystemExit(f"error: image {image_hw} is not a whole number of {stride} cells")
+  prior = np.asarray(lss.ground_depth_prior(K, cam_to_ego, image_hw=image_hw, stride=stride,
+                                            lss_cfg=lss_cfg))[0]  # [h, w, D]
+  probs = jax.nn.softmax(jnp.asarray(prior), -1)[None]
+  sees_ground = (prior.max(-1) > prior.min(-1))[..., None]  # rays that meet the road in range
+  ego = seq.ego_poses()
+  lift = jax.jit(lambda ctx: lss.lift_splat(
+      jnp.concatenate([probs, probs]), ctx, jnp.asarray(np.concatenate([K, K])),
+      jnp.asarray(np.concatenate([cam_to_ego, cam_to_ego])), image_hw=image_hw, stride=stride,
+      lss_cfg=lss_cfg, halo=max_shift))
+  rows = []
+  for t in range(0, seq.num_frames - frame_step, every):
+    maps = []
+    for k in (t, t + frame_step):
+      f = texture_features(kitti_layout.load_image_rgb(seq.image_paths[k]), image_hw)
+      maps.append(f.reshape(h, height // h, w, width // w, 3).mean((1, 3)) * sees_ground)
+    bev = lift(jnp.asarray(np.stack(maps)))  # [2, X + 2r, Y + 2r, 3]
+    occupied = (jnp.abs(bev).sum(-1, keepdims=True) > 0).astype(jnp.float32)
+    mean = (bev * occupied).sum((1, 2), keepdims=True) / jnp.maximum(occupied.sum((1, 2)), 1)[
+        :, None, None]
+    if centre:
+      bev = (bev - mean) * occupied  # zero-mean where occupied, 0 where empty
+    else:
+      bev = bev - bev.mean((1, 2), keepdims=True)
+    corr = np.asarray(correlation_lib.halo_correlation(bev[:1], bev[1:], max_shift))[0]
+    valid = np.asarray(correlation_lib.halo_correlation(occupied[:1], occupied[1:], max_shift))[0]
+    cells = valid.min(-1) > 0  # every shift of the window occupied in both frames
+    T = np.linalg.inv(ego[t]) @ ego[t + frame_step]  # frame t + step in frame t
+    rel = np.array([[T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])]], np.float32)
+    flow = np.asarray(losses.flow_targets(jnp.asarray(rel), lss_cfg))[0][cells].mean(0)
+    dx, dy = correlation_lib.displacements(max_shift)[int(np.argmax(corr[cells].sum(0)))]
+    rows.append((dx - flow[0], dy - flow[1], flow[0]))
+  return np.asarray(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--config", default="cpu", choices=presets.PRESETS,
+                      help="preset whose BEV grid, crop and correlation radius are used")
+  parser.add_argument("--kitti-root", default="", help="a KITTI-layout root (default: synthetic)")
+  parser.add_argument("--sequence", default="07")
+  parser.add_argument("--image-hw", default="", help="H,W (default: the preset's)")
+  parser.add_argument("--row-strides", default="8,4,2", help="row strides to compare")
+  parser.add_argument("--col-stride", type=int, default=8)
+  parser.add_argument("--frame-step", type=int, default=2, help="pairs (t, t + step)")
+  parser.add_argument("--every", type=int, default=9, help="one pair every N frames")
+  parser.add_argument("--depth-sigma", type=float, default=0.3,
+                      help="sigma (m) of the ground depth prior used as the depth")
+  parser.add_argument("--no-centre", action="store_true",
+                      help="subtract the mean over all cells instead (empty cells not 0)")
+  args = parser.parse_args(argv)
+  cfg = presets.get_config(args.config)
+  image_hw = (tuple(int(v) for v in args.image_hw.split(",")) if args.image_hw
+              else cfg.data.image_hw)
+  root = args.kitti_root or cfg.data.synthetic_root
+  if not args.kitti_root:
+    synthetic.generate(root, [args.sequence])
+  try:
+    seq = kitti_layout.load_sequence(root, args.sequence, require_poses=True)
+  except kitti_layout.KittiFormatError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  # Ground depth as sharp as the bins allow: the probe asks about the geometry, not the depth.
+  lss_cfg = dataclasses.replace(cfg.model.lss, depth_prior="ground",
+                                depth_prior_sigma_m=args.depth_sigma)
+  r = cfg.model.correlation.max_shift
+  print(f"{root} sequence {args.sequence}, {image_hw[0]} x {image_hw[1]}, pairs (t, t + "
+        f"{args.frame_step}) every {args.every} frames, {lss_cfg.cell_m} m cells, r = {r}, "
+        f"depth sigma {args.depth_sigma} m, {'not ' if args.no_centre else ''}centred")
+  print("| lift stride (rows, cols) | pairs | argmax - GT, x (cells) | y (cells) | mean-shift "
+        "guess, x (cells) |\n|---|---|---|---|---|")
+  for row_stride in (int(v) for v in args.row_strides.split(",")):
+    e = pair_shift_errors(seq, lss_cfg, image_hw, (row_stride, args.col_stride), r,
+                          args.frame_step, args.every, centre=not args.no_centre)
+    print(f"| ({row_stride}, {args.col_stride}) | {len(e)} | {np.abs(e[:, 0]).mean():.2f} | "
+          f"{np.abs(e[:, 1]).mean():.2f} | {np.abs(e[:, 2] - e[:, 2].mean()).mean():.2f} |",
+          flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
