@@ -98,6 +98,9 @@ def make_optimizer(train_cfg: config_lib.TrainConfig) -> optax.GradientTransform
   """
   if not 0.0 <= train_cfg.ema_decay < 1.0:  # checked here: every state and step builds this
     raise ValueError(f"train.ema_decay: expected in [0, 1), got {train_cfg.ema_decay}")
+  if train_cfg.freeze_backbone_steps < 0:
+    raise ValueError(f"train.freeze_backbone_steps: expected >= 0, got "
+                     f"{train_cfg.freeze_backbone_steps}")
   parts = []
   if train_cfg.grad_clip_norm > 0:
     parts.append(optax.clip_by_global_norm(train_cfg.grad_clip_norm))
@@ -109,7 +112,7 @@ def make_optimizer(train_cfg: config_lib.TrainConfig) -> optax.GradientTransform
 # The TrainConfig fields `make_optimizer` and the state update (ema_decay) read; the others (steps, logging, ...) are dropped from
 # the compile-cache keys so that runs differing only there share one compiled step.
 _OPTIMIZER_FIELDS = ("learning_rate", "weight_decay", "lr_decay", "lr_decay_steps", "warmup_steps",
-                     "grad_clip_norm", "ema_decay")
+                     "grad_clip_norm", "ema_decay", "freeze_backbone_steps")
 
 
 def _optimizer_cfg(train_cfg: config_lib.TrainConfig) -> config_lib.TrainConfig:
@@ -189,9 +192,16 @@ def create_train_state(cfg: config_lib.Config, mesh: Mesh, rng: jax.Array) -> Tr
   """Initialises the state shape-first: `eval_shape` -> shardings -> `jit(init, out_shardings)`.
 
   Every leaf comes out replicated on `mesh` (all processes compute the same init from `rng`).
+  With `model.encoder.pretrained`, the backbone's params and BN statistics are then replaced by
+  the ImageNet weights (`bevodom_jax.pretrained`; torch is never imported here).
   """
   init = _jitted_init(*_init_key(cfg), mesh)
-  return init(sharding_lib.put_replicated(rng, mesh))
+  state = init(sharding_lib.put_replicated(rng, mesh))
+  if cfg.model.encoder.pretrained:
+    from bevodom_jax import pretrained  # only runs that ask for weights read them
+
+    state = pretrained.load_into_state(state, cfg.model.encoder, mesh)
+  return state
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,8 +209,8 @@ def create_train_state(cfg: config_lib.Config, mesh: Mesh, rng: jax.Array) -> Tr
 
 
 def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, loss_cfg,
-               schedule, axis_name: str | None = None,
-               ema_decay: float = 0.0) -> tuple[TrainState, dict[str, jax.Array]]:
+               schedule, axis_name: str | None = None, ema_decay: float = 0.0,
+               freeze_backbone_steps: int = 0) -> tuple[TrainState, dict[str, jax.Array]]:
   """One optimiser update on `batch` (global under jit, device-local under shard_map).
 
   Args:
@@ -210,6 +220,8 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     rng: the dropout base key; the step (and under shard_map the device index) is folded in.
     axis_name: None under jit; the mesh axis under shard_map (explicit pmean of grads/metrics).
     ema_decay: `train.ema_decay`; the average is kept only when the state holds one.
+    freeze_backbone_steps: `train.freeze_backbone_steps`: zero updates of `params["backbone"]`
+      while `state.step` < it (the optimiser state still advances on its gradients).
   Returns:
     (new state, metrics): scalar global-batch means: `loss` and every loss term, `grad_norm`,
     `param_norm`, `lr` (the rate this update used), `finite` (loss and gradients finite).
@@ -246,6 +258,12 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     terms = jax.lax.pmean(terms, axis_name)
 
   updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
+  if freeze_backbone_steps > 0:
+    # Masked after Adam, not before: its moments keep tracking the backbone's gradients, so the
+    # first unfrozen updates are the usual size (zeroed gradients would make them ~3x larger).
+    frozen = state.step < freeze_backbone_steps
+    updates = dict(updates, backbone=jax.tree.map(lambda u: jnp.where(frozen, 0.0, u).astype(
+        u.dtype), updates["backbone"]))
   new_params = optax.apply_updates(state.params, updates)
   grad_norm = optax.tree.norm(grads)
   metrics = dict(terms)
@@ -300,14 +318,19 @@ FORMS = ("jit", "shard_map")
 def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str):
   tx = make_optimizer(train_cfg)
   schedule = make_lr_schedule(train_cfg)
+  if train_cfg.freeze_backbone_steps and model_cfg.encoder.backbone == "compact":
+    raise ValueError("train.freeze_backbone_steps: needs a ResNet backbone (model.encoder."
+                     "backbone=compact has none)")
   rep, dat = sharding_lib.replicated(mesh), sharding_lib.data_sharded(mesh)
+  extra = dict(ema_decay=train_cfg.ema_decay,
+               freeze_backbone_steps=train_cfg.freeze_backbone_steps)
   if form == "jit":
     body = functools.partial(train_step, model=build_model(model_cfg), tx=tx, loss_cfg=loss_cfg,
-                             schedule=schedule, ema_decay=train_cfg.ema_decay)
+                             schedule=schedule, **extra)
   elif form == "shard_map":
     inner = functools.partial(train_step, model=build_model(model_cfg, sharding_lib.DATA_AXIS),
                               tx=tx, loss_cfg=loss_cfg, schedule=schedule,
-                              axis_name=sharding_lib.DATA_AXIS, ema_decay=train_cfg.ema_decay)
+                              axis_name=sharding_lib.DATA_AXIS, **extra)
     body = jax.shard_map(inner, mesh=mesh, in_specs=(P(), P(sharding_lib.DATA_AXIS), P()),
                          out_specs=(P(), P()))
   else:
