@@ -75,6 +75,9 @@ def _parse_size(text: str) -> tuple[int, int]:
 def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(prog="python -m data_prep.synthetic", description=__doc__.split("\n")[0])
   parser.add_argument("--out", help="KITTI root to write (sequences/, poses/)")
+  parser.add_argument("--layout", default="kitti", choices=("kitti", "nclt", "oxford"),
+                      help="folder layout and file formats to write (default kitti; nclt / "
+                      "oxford: data_prep/world/layout_datasets.py, docs/datasets.md)")
   parser.add_argument("--sequences", default=",".join(SEQUENCES),
                       help="comma-separated sequence names (default: 00-10)")
   parser.add_argument("--frames", type=int, default=0,
@@ -102,6 +105,22 @@ def main(argv: list[str] | None = None) -> int:
           f"core (CPU time; {stats['fps_wall']:.1f} frames/s wall on this machine)")
     return 0
   names = [s.strip() for s in args.sequences.split(",") if s.strip()]
+  if args.layout != "kitti":
+    from data_prep.world import layout_datasets  # noqa: PLC0415
+    if args.sequences == ",".join(SEQUENCES):  # the default: every sequence with a session name
+      names = list(layout_datasets.SESSIONS[args.layout])
+    try:
+      summary = layout_datasets.generate_layout(
+          args.layout, args.out, names, args.frames or None, args.seed, args.workers,
+          progress=not args.no_progress, shake=args.shake, exposure=args.exposure,
+          overwrite=args.overwrite, style=args.style, _image_size=args.image_size)
+    except ValueError as e:
+      parser.error(str(e))
+    print(f"synthetic {args.layout} root {args.out}: sessions "
+          + ", ".join(f"{v} (sequence {k})" for k, v in summary["sessions"].items())
+          + f"; rendered {summary['frames_rendered']} frames in {summary['wall_s']:.1f} s "
+          f"({args.image_size[0]}x{args.image_size[1]})")
+    return 0
   summary = generate(args.out, names, args.frames or None, args.seed, args.workers,
                      progress=not args.no_progress, shake=args.shake, exposure=args.exposure,
                      overwrite=args.overwrite, style=args.style, _image_size=args.image_size)

@@ -30,6 +30,7 @@ import jax  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
 
 from bevodom_jax import config as config_lib  # noqa: E402
+from bevodom_jax import pretrained as pretrained_lib  # noqa: E402
 from bevodom_jax.data import example_spec as spec  # noqa: E402
 from bevodom_jax.eval import evaluation  # noqa: E402
 from bevodom_jax.eval import inference  # noqa: E402
@@ -46,13 +47,20 @@ class UsageError(Exception):
   """A problem with the user's input: printed without a traceback, exit code 2."""
 
 
-def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-  p = argparse.ArgumentParser(prog="python -m experiments.kitti", description=__doc__,
+def parse_args(argv: Sequence[str] | None, *, presets_module: Any = presets,
+               prog: str = "python -m experiments.kitti", description: str | None = None,
+               root_flag: str = "--kitti-root",
+               root_help: str = "a KITTI odometry root (sequences/, poses/); default: the "
+                                "synthetic world") -> argparse.Namespace:
+  """The runner's flags; `experiments.nclt` / `experiments.oxford` pass their presets and root
+  flag (its value lands in `args.kitti_root` only for "--kitti-root", else `args.dataset_root`)."""
+  p = argparse.ArgumentParser(prog=prog, description=description or __doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--config", default=presets.DEFAULT, choices=presets.PRESETS,
-                 help=f"preset (default {presets.DEFAULT!r}; see experiments/configs/kitti.py)")
-  p.add_argument("--kitti-root", default="",
-                 help="a KITTI odometry root (sequences/, poses/); default: the synthetic world")
+  p.add_argument("--config", default=presets_module.DEFAULT, choices=presets_module.PRESETS,
+                 help=f"preset (default {presets_module.DEFAULT!r}; see "
+                      f"{presets_module.__name__.replace('.', '/')}.py)")
+  p.add_argument(root_flag, default="", help=root_help,
+                 dest="kitti_root" if root_flag == "--kitti-root" else "dataset_root")
   p.add_argument("--workdir", default="",
                  help="run folder (default: a fresh runs/<config>-<time>); reused = resumed")
   p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -76,10 +84,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-def resolve_config(args: argparse.Namespace) -> config_lib.Config:
-  cfg = presets.get_config(args.config)
+def resolve_config(args: argparse.Namespace, presets_module: Any = presets) -> config_lib.Config:
+  cfg = presets_module.get_config(args.config)
   overrides = list(args.overrides)
-  if args.kitti_root:
+  if getattr(args, "kitti_root", ""):
     overrides.append(f"data.kitti_root={args.kitti_root}")
   if args.coordinator_address:
     overrides.append(f"mesh.coordinator_address={args.coordinator_address}")
@@ -154,8 +162,11 @@ def _load_state(cfg: config_lib.Config, checkpoint: str) -> train_lib.TrainState
     raise UsageError(str(e)) from None
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-  cfg = resolve_config(args)
+def run(args: argparse.Namespace, *, presets_module: Any = presets,
+        convert: Any = None) -> dict[str, Any]:
+  """The whole run. `convert(cfg, args, overwrite) -> cfg`, if given, runs before `prepare_data`
+  (another dataset staged as a KITTI-layout root and named in data.kitti_root)."""
+  cfg = resolve_config(args, presets_module)
   workdir = args.workdir or os.path.join(
       "runs", f"{cfg.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
   workdir = os.path.abspath(workdir)
@@ -179,13 +190,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                                                               "jax")))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
   distributed.initialize(cfg.mesh)  # before any JAX computation
+
+  def prepare(cfg, overwrite=False):
+    if convert is not None:
+      cfg = convert(cfg, args, overwrite)
+    return prepare_data(cfg, args.cache_dir, overwrite)
+
   if jax.process_count() > 1:
     if jax.process_index() == 0:  # one process writes the (shared) data folders
-      prepare_data(cfg, args.cache_dir, args.overwrite)
+      prepare(cfg, args.overwrite)
     multihost_utils.sync_global_devices("bevodom_jax: data ready")
-    cfg, kitti_root = prepare_data(cfg, args.cache_dir)  # finds the data complete
+    cfg, kitti_root = prepare(cfg)  # finds the data complete
   else:
-    cfg, kitti_root = prepare_data(cfg, args.cache_dir, args.overwrite)
+    cfg, kitti_root = prepare(cfg, args.overwrite)
   if args.eval_only:
     state = _load_state(cfg, args.checkpoint)
     summary: dict[str, Any] = {"checkpoint": os.path.abspath(args.checkpoint)}
@@ -215,12 +232,14 @@ def _print_summary(summary: dict[str, Any]) -> None:
   print(f"report: {os.path.join(summary['workdir'], 'eval', 'report.md')}")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, parser_kw: dict | None = None,
+         run_kw: dict | None = None) -> int:
+  """The CLI; `parser_kw` / `run_kw` go to `parse_args` / `run` (experiments.nclt, .oxford)."""
   logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-  args = parse_args(argv)
+  args = parse_args(argv, **(parser_kw or {}))
   try:
-    summary = run(args)
-  except UsageError as e:
+    summary = run(args, **(run_kw or {}))
+  except (UsageError, pretrained_lib.PretrainedError) as e:  # bad input: no traceback
     print(f"error: {e}", file=sys.stderr)
     return 2
   _print_summary(summary)
