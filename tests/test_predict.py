@@ -212,6 +212,10 @@ def test_benchmark_predict_row(smoke_export):
                                 export_lib.load_params(smoke_export / "export"), frames=2)
   assert row["encodes"] == 2 + 2  # two warm-up pushes, then one encode per frame
   assert row["model_frames_per_s"] >= row["frames_per_s"] > 0
+  section = benchmark.markdown_section({"machine": {
+      "date": "d", "cpu": "c", "cpu_count": 2, "memory_gib": 1.0, "device_kind": "cpu",
+      "backend": "cpu", "allocator": "a", "jax": "j"}, "config": "smoke", "predict": row})
+  assert f"{row['frames_per_s']:.1f} frames/s end to end" in section
 
 
 def test_video_frames(tmp_path):

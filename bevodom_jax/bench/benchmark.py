@@ -1195,6 +1195,13 @@ def markdown_section(results: dict[str, Any]) -> str:
           (f"{r['frames_per_s']:.2f} frames/s" if "frames_per_s" in r else
            f"{r['pairs_per_s']:.2f} pairs/s" if "pairs_per_s" in r else ""))
          for r in step_rows]))
+  predict = results.get("predict")
+  if predict:  # experiments.predict's per-frame path, batch 1
+    lines.append("")
+    lines.append(f"`experiments.predict` ({predict['input_hw'][0]}x{predict['input_hw'][1]} PNG -> "
+                 f"{predict['image_hw'][0]}x{predict['image_hw'][1]}, {predict['frames']} frames, "
+                 f"{predict['encodes']} encodes): {predict['frames_per_s']:.1f} frames/s end to "
+                 f"end incl. decode, {predict['model_frames_per_s']:.1f} frames/s model only.")
   allocators = results.get("allocators", {})
   timed = {k: v for k, v in allocators.items() if isinstance(v, dict) and "pairs_per_s" in v}
   if timed:
