@@ -565,7 +565,7 @@ def columns_fast_path(model_cfg: config_lib.ModelConfig, image_hw, K, cam_to_ego
   if lss_cfg.splat != "columns":
     return False
   halo = model_cfg.correlation.max_shift if model_cfg.correlation.halo else 0
-  ids = lss.bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=model_cfg.encoder.output_stride,
+  ids = lss.bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=model_cfg.encoder.lift_stride,
                          lss_cfg=lss_cfg, halo=halo)
   _, _, win_x, win_y = lss.bev_window(lss_cfg, halo)
   return bool(lss.row_invariant_cells(ids, win_x * win_y)[0])
