@@ -79,6 +79,13 @@ class EncoderConfig:
   # Ground points of a forward motion only line up between frames when the lifted rows are dense
   # enough on the road (DESIGN.md "Learning on CPU"). 1: off.
   lift_rows: int = 1
+  # With lift_rows > 1: > 0 makes the fine embedding read, per lifted cell, the mean of the
+  # image minus its Gaussian blur of this sigma (pixels of the network input): a fixed band-pass
+  # whose BEV maps match at the true shift from step 0. 0: the raw pixels of each patch.
+  fine_highpass_sigma: float = 0.0
+  # Compact encoder: its 1x1 head starts at zero, so at init the depth is the depth prior and
+  # the context the fine embedding alone (random head outputs hide the match; DESIGN.md).
+  zero_init_head: bool = False
   # Width of the first ResNet stage (64 in torchvision); smaller for CPU presets.
   base_width: int = 64
   # Channels of each of the 4 FPN levels; concatenated -> 4 x fpn_channels at the output stride.
@@ -188,6 +195,10 @@ class DecoderConfig:
   # > 0: the decoder reads softmax(corr / T) over the shifts of each cell (a per-cell matching
   # distribution, what the flow loss supervises) instead of the raw correlation. 0: raw (paper).
   input_softmax_temperature: float = 0.0
+  # > 0: the MLP also reads the matching pooled over the map (pose_decoder.pooled_matching: the
+  # mean per-cell softmax(corr / T) and the softmax of the mean corr / T over the cells whose
+  # every shift has features), 2 (2r + 1)^2 numbers. 0: off (paper).
+  pooled_temperature: float = 0.0
   # How the pose is read out of the correlation volume: "mlp" (the convs + MLP above, paper) or
   # "flow_fit" (no parameters: soft-argmax shift per cell, then a weighted rigid fit over the
   # crop's cells, models/flow_fit.py; DESIGN.md "Learning on CPU").

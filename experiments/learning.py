@@ -61,6 +61,11 @@ VARIANTS: dict[str, tuple[str, ...]] = {
                   "model.lss.depth_prior=none", "loss.flow_weight=0", "data.rotation_prob=0",
                   "data.pair_max_frames=6", "model.correlation.halo=false"),
     "uniform-pairs": ("data.rotation_prob=0", "data.pair_max_frames=6"),
+    # Lifted rows 2 px apart whose context starts as a fixed band-pass of the image (cell means
+    # of image - blur) under a zero-initialised head, so the correlation follows the motion at
+    # init (experiments.matchability --model); centred, L2-normalised BEV cells.
+    "band": ("model.encoder.lift_rows=4", "model.encoder.fine_highpass_sigma=3",
+             "model.encoder.zero_init_head=true", "model.correlation.feature_norm=centre_l2"),
     "log-bins": ("model.lss.depth_spacing=log", "model.lss.depth_log_bins=32",
                  "model.lss.depth_max_m=40"),
 }

@@ -14,6 +14,16 @@ the mean guess at row stride 8 and 4 and follows the motion at row stride 2, i.e
 must be ~2 input pixels apart before forward motion shows up in the BEV at 0.8 m cells.
 
   python -m experiments.matchability --sequence 07 --row-strides 8,4,2
+
+`--model` asks the same of the preset's own network at init (random weights, `--set` overrides):
+its correlation volume on the same pairs, the argmax of its sum over the fully occupied cells,
+and the per-cell soft-argmax end-point error at the flow loss's temperature. A network whose
+correlation misses by more than the mean guess at init has to learn matching before the decoder
+can learn the speed (DESIGN.md, "Learning on CPU", fourth round).
+
+  python -m experiments.matchability --sequence 07 --model \
+      --set model.encoder.lift_rows=4 --set model.encoder.fine_highpass_sigma=3 \
+      --set model.encoder.zero_init_head=true --set model.correlation.feature_norm=centre
 """
 
 from __future__ import annotations
@@ -28,9 +38,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import geometry
 from bevodom_jax import lss
+from bevodom_jax import models
+from bevodom_jax.eval import predict
 from bevodom_jax.train import losses
 from data_prep import kitti_layout
 from data_prep import synthetic
@@ -83,11 +96,56 @@ def pair_shift_errors(seq, lss_cfg, image_hw: tuple[int, int], stride: tuple[int
     corr = np.asarray(correlation_lib.halo_correlation(bev[:1], bev[1:], max_shift))[0]
     valid = np.asarray(correlation_lib.halo_correlation(occupied[:1], occupied[1:], max_shift))[0]
     cells = valid.min(-1) > 0  # every shift of the window occupied in both frames
-    T = np.linalg.inv(ego[t]) @ ego[t + frame_step]  # frame t + step in frame t
-    rel = np.array([[T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])]], np.float32)
-    flow = np.asarray(losses.flow_targets(jnp.asarray(rel), lss_cfg))[0][cells].mean(0)
+    flow = np.asarray(losses.flow_targets(jnp.asarray(_rel_3dof(ego, t, frame_step)),
+                                          lss_cfg))[0][cells].mean(0)
     dx, dy = correlation_lib.displacements(max_shift)[int(np.argmax(corr[cells].sum(0)))]
     rows.append((dx - flow[0], dy - flow[1], flow[0]))
+  return np.asarray(rows)
+
+
+def _rel_3dof(ego: np.ndarray, t: int, step: int) -> np.ndarray:
+  """f32[1, 3] (x, y, yaw) of frame t + step in frame t (the targets' T_{t+1<-t})."""
+  T = np.linalg.inv(ego[t]) @ ego[t + step]
+  return np.array([[T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])]], np.float32)
+
+
+def model_shift_errors(seq, cfg, frame_step: int, every: int, seed: int = 0) -> np.ndarray:
+  """f64[P, 3]: per pair (argmax of the summed correlation dx - GT dx, per-cell soft-argmax
+  end-point error, GT dx), cells, of `cfg.model` at init with `seed`, on frames decoded as
+  training decodes them (`predict.network_input`); cells whose whole window is occupied."""
+  model = models.build_model(cfg.model)
+  ego = seq.ego_poses()
+  image_hw = tuple(cfg.data.image_hw)
+  cam_to_ego = np.asarray(seq.cam_to_ego, np.float32)[None]
+
+  def frame(k):
+    image, K = predict.network_input(kitti_layout.load_image_rgb(seq.image_paths[k]), seq.K,
+                                     image_hw, cfg.data.image_rows)
+    return predict.normalize_image(image), K
+
+  _, K = frame(0)
+  K = K[None]
+  variables = model.init({"params": jax.random.key(seed)},
+                         np.zeros((1, 2, *image_hw, 3), np.float32), K, cam_to_ego, train=False)
+  forward = jax.jit(lambda v, images: model.apply(v, images, K, cam_to_ego, train=False)[1])
+  r = cfg.model.correlation.max_shift
+  shifts = np.asarray(correlation_lib.displacements(r), np.float64)  # [K, 2] (dx, dy)
+  rows = []
+  for t in range(0, seq.num_frames - frame_step, every):
+    images = np.stack([frame(t)[0], frame(t + frame_step)[0]])[None]
+    aux = forward(variables, images)
+    corr, valid = np.asarray(aux["corr"])[0], np.asarray(aux["corr_valid"])[0]
+    cells = valid.min(-1) > 0
+    if not cells.any():
+      continue
+    flow = np.asarray(losses.flow_targets(jnp.asarray(_rel_3dof(ego, t, frame_step)),
+                                          cfg.model.lss))[0][cells]  # [N, 2]
+    dx = shifts[int(np.argmax(corr[cells].sum(0))), 0]
+    logits = corr[cells].astype(np.float64) / cfg.loss.flow_temperature
+    probs = np.exp(logits - logits.max(-1, keepdims=True))
+    probs /= probs.sum(-1, keepdims=True)
+    epe = np.linalg.norm(probs @ shifts - flow, axis=-1).mean()
+    rows.append((dx - flow[:, 0].mean(), epe, flow[:, 0].mean()))
   return np.asarray(rows)
 
 
@@ -106,8 +164,19 @@ def main(argv: list[str] | None = None) -> int:
                       help="sigma (m) of the ground depth prior used as the depth")
   parser.add_argument("--no-centre", action="store_true",
                       help="subtract the mean over all cells instead (empty cells not 0)")
+  parser.add_argument("--model", action="store_true",
+                      help="score the preset's own network at init instead of hand-made features")
+  parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                      help="config override (repeatable; with --model: the network scored)")
+  parser.add_argument("--seed", type=int, default=0, help="init seed of --model")
   args = parser.parse_args(argv)
   cfg = presets.get_config(args.config)
+  for item in args.overrides:
+    try:
+      cfg = config_lib.apply_overrides(cfg, [item])
+    except (KeyError, ValueError) as e:
+      print(f"error: --set {item}: {e}", file=sys.stderr)
+      return 2
   image_hw = (tuple(int(v) for v in args.image_hw.split(",")) if args.image_hw
               else cfg.data.image_hw)
   root = args.kitti_root or cfg.data.synthetic_root
@@ -118,6 +187,19 @@ def main(argv: list[str] | None = None) -> int:
   except kitti_layout.KittiFormatError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  if args.model:
+    print(f"{root} sequence {args.sequence}: the `{args.config}` network at init (seed "
+          f"{args.seed}), overrides {args.overrides or 'none'}; pairs (t, t + {args.frame_step}) "
+          f"every {args.every} frames")
+    e = model_shift_errors(seq, cfg, args.frame_step, args.every, args.seed)
+    if not len(e):
+      print("error: no pair has a fully occupied correlation window", file=sys.stderr)
+      return 2
+    print("| pairs | argmax of summed corr - GT, x (cells) | per-cell soft-argmax EPE (cells) | "
+          f"mean-shift guess, x (cells) |\n|---|---|---|---|\n| {len(e)} | "
+          f"{np.abs(e[:, 0]).mean():.2f} | {e[:, 1].mean():.2f} | "
+          f"{np.abs(e[:, 2] - e[:, 2].mean()).mean():.2f} |")
+    return 0
   # Ground depth as sharp as the bins allow: the probe asks about the geometry, not the depth.
   lss_cfg = dataclasses.replace(cfg.model.lss, depth_prior="ground",
                                 depth_prior_sigma_m=args.depth_sigma)

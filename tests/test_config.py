@@ -48,3 +48,11 @@ def test_import_does_not_pull_tensorflow():
           "  if m.name != 'bevodom_jax.data.input_pipeline': importlib.import_module(m.name)\n"
           "assert 'tensorflow' not in sys.modules, 'tensorflow imported'")
   subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_named_learning_variants_apply_to_the_cpu_preset():
+  """Every named variant of experiments.learning names real config keys with valid values."""
+  from experiments import learning
+  for name, overrides in learning.VARIANTS.items():
+    cfg = config_lib.apply_overrides(presets.get_config("cpu"), list(overrides))
+    assert cfg.name == "cpu", name

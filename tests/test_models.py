@@ -465,6 +465,40 @@ def test_compact_sub_row_head_is_depth_to_space():
         np.testing.assert_allclose(out[k * i + sub, j], want, rtol=1e-4, atol=1e-4)
 
 
+def test_fine_band_pass_is_cell_mean_of_image_minus_gaussian_blur():
+  """`fine_highpass_sigma` + `zero_init_head`: OpenCV's Gaussian blur (replicated border) is the
+  independent twin of `highpass`; at init the depth logits are 0 and the context of lifted cell
+  (row, col) is the fine embedding of the mean over its (8 / k) x 8 pixels of image - blur
+  (loops over cells and pixels)."""
+  import cv2
+  from bevodom_jax.models.compact import CompactEncoder, highpass
+  images = np.random.default_rng(2).normal(size=(2, 32, 48, 3)).astype(np.float32)
+  sigma, k = 1.5, 4
+  radius = int(round(3 * sigma))
+  want = np.stack([[im[..., c] - cv2.GaussianBlur(im[..., c], (2 * radius + 1,) * 2, sigma,
+                                                  borderType=cv2.BORDER_REPLICATE)
+                    for c in range(3)] for im in images]).transpose(0, 2, 3, 1)
+  np.testing.assert_allclose(np.asarray(jax.jit(highpass, static_argnums=1)(images, sigma)),
+                             want, atol=1e-5)
+  enc = CompactEncoder(8, 5, 3, "group", lift_rows=k, fine_highpass_sigma=sigma,
+                       zero_init_head=True)
+  variables = enc.init(jax.random.key(0), images, train=False)
+  logits, context = enc.apply(variables, images, train=False)
+  assert logits.shape == (2, 16, 6, 5) and not np.any(np.asarray(logits))
+  Wf = np.asarray(variables["params"]["fine_patch"]["kernel"])  # [3, C]
+  bf = np.asarray(variables["params"]["fine_patch"]["bias"])
+  rows = 8 // k
+  for b in range(2):
+    for i in range(16):
+      for j in range(6):
+        mean = np.zeros(3)
+        for a in range(rows):
+          for c in range(8):
+            mean += want[b, rows * i + a, 8 * j + c] / (rows * 8)
+        np.testing.assert_allclose(np.asarray(context[b, i, j]), mean @ Wf + bf, rtol=1e-4,
+                                   atol=1e-5)
+
+
 def test_cpu_model_with_sub_rows_lifts_finer_rows():
   cfg = kitti_configs.get_config("cpu")
   cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder=dataclasses.replace(
@@ -479,6 +513,12 @@ def test_cpu_model_with_sub_rows_lifts_finer_rows():
   with pytest.raises(ValueError, match="lift_rows"):
     bad = dataclasses.replace(cfg.model, encoder=dataclasses.replace(cfg.model.encoder,
                                                                       lift_rows=3))
+    models.build_model(bad).init({"params": jax.random.key(0)}, images, K, cam_to_ego,
+                                 train=False)
+  with pytest.raises(ValueError, match="fine_highpass_sigma"):  # no fine embedding at k = 1
+    bad = dataclasses.replace(cfg.model, encoder=dataclasses.replace(cfg.model.encoder,
+                                                                      lift_rows=1,
+                                                                      fine_highpass_sigma=3.0))
     models.build_model(bad).init({"params": jax.random.key(0)}, images, K, cam_to_ego,
                                  train=False)
 
@@ -526,3 +566,52 @@ def test_centred_bev_is_zero_mean_where_occupied_and_zero_elsewhere(norm):
     assert bev[occupied].std() > 1e-3
   else:
     np.testing.assert_allclose(np.linalg.norm(bev[occupied], axis=-1), 1.0, atol=1e-4)
+  # Gradients stay finite through the exact zeros of the empty cells (a norm's gradient at 0 is
+  # NaN: centre_l2 trained to NaN before).
+  K2, c2e2 = np.repeat(K, 2, 0), np.repeat(cam_to_ego, 2, 0)
+
+  def total(params):
+    b, _ = model.apply({**variables, "params": params}, probs, context, K2, c2e2,
+                       image_hw=(height, width), train=False, method=model.to_bev)
+    return jnp.sum(b) + jnp.sum(b * b)
+
+  grads = jax.tree_util.tree_leaves(jax.jit(jax.grad(total))(variables["params"]))
+  assert grads and all(np.isfinite(np.asarray(g)).all() for g in grads)
+
+
+def test_pooled_matching_matches_loops():
+  """`decoder.pooled_temperature`: the vote (mean per-cell softmax) and the softmax of the mean
+  correlation over fully valid cells, against loops over cells and shifts."""
+  from bevodom_jax.models.pose_decoder import pooled_matching
+  rng = np.random.default_rng(3)
+  corr = rng.normal(size=(2, 4, 5, 9)).astype(np.float32)
+  valid = (rng.uniform(size=(2, 4, 5, 9)) > 0.1).astype(np.float32)
+  T = 0.5
+  got = np.asarray(jax.jit(pooled_matching, static_argnums=2)(corr, valid, T))
+  for b in range(2):
+    votes, total, mean = np.zeros(9), 0.0, np.zeros(9)
+    for i in range(4):
+      for j in range(5):
+        if all(valid[b, i, j, k] > 0 for k in range(9)):
+          e = [np.exp(corr[b, i, j, k] / T) for k in range(9)]
+          votes += np.asarray(e) / sum(e)
+          mean += corr[b, i, j].astype(np.float64)
+          total += 1
+    assert total > 0
+    votes, mean = votes / total, mean / total
+    soft = np.exp(mean / T) / np.exp(mean / T).sum()
+    np.testing.assert_allclose(got[b], np.concatenate([votes, soft]), rtol=1e-4, atol=1e-6)
+  # Wired into the cpu model: fc1 reads the flattened convs plus the 2 K pooled numbers.
+  cfg = kitti_configs.get_config("cpu")
+  mcfg = dataclasses.replace(cfg.model, decoder=dataclasses.replace(cfg.model.decoder,
+                                                                      pooled_temperature=0.1))
+  K, cam_to_ego = _camera(1, cfg.data.image_hw)
+  images = jax.ShapeDtypeStruct((1, 2, *cfg.data.image_hw, 3), jnp.float32)
+  shapes = jax.eval_shape(lambda im: models.build_model(mcfg).init(
+      {"params": jax.random.key(0)}, im, K, cam_to_ego, train=False), images)
+  plain = jax.eval_shape(lambda im: models.build_model(cfg.model).init(
+      {"params": jax.random.key(0)}, im, K, cam_to_ego, train=False), images)
+  k = (2 * cfg.model.correlation.max_shift + 1) ** 2
+  assert (shapes["params"]["decoder"]["fc1"]["kernel"].shape[0]
+          == plain["params"]["decoder"]["fc1"]["kernel"].shape[0] + 2 * k)
+

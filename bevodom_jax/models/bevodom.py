@@ -148,13 +148,19 @@ class ImageEncoder(nn.Module):
         raise ValueError(f"model.encoder.lift_rows: expected a divisor of {COMPACT_STRIDE} (and "
                          f"an image height divisible by {COMPACT_STRIDE}), got {enc.lift_rows} "
                          f"at height {height}")
+      if enc.fine_highpass_sigma > 0 and enc.lift_rows == 1:
+        raise ValueError("model.encoder.fine_highpass_sigma: the fine embedding exists with "
+                         "lift_rows > 1 only")
       encoder = CompactEncoder(enc.base_width, cfg.lss.num_depth_bins, cfg.lss.context_channels,
-                               cfg.norm, enc.compact_stem, lift_rows=enc.lift_rows, dtype=dtype,
+                               cfg.norm, enc.compact_stem, lift_rows=enc.lift_rows,
+                               fine_highpass_sigma=enc.fine_highpass_sigma,
+                               zero_init_head=enc.zero_init_head, dtype=dtype,
                                bn_axis_name=bn_axis, name="encoder")
       depth_logits, context = encoder(frames.astype(dtype), train=train)
     else:
-      if enc.lift_rows != 1:
-        raise ValueError("model.encoder.lift_rows: only the compact encoder has sub-row heads")
+      if enc.lift_rows != 1 or enc.fine_highpass_sigma > 0 or enc.zero_init_head:
+        raise ValueError("model.encoder.lift_rows / fine_highpass_sigma / zero_init_head: only "
+                         "the compact encoder has them")
       backbone = ResNet(enc.backbone, enc.base_width, dtype=dtype, bn_axis_name=bn_axis,
                         name="backbone")
       # freeze_bn: the trunk's BN reads (and keeps) its running statistics; `train` only
@@ -218,8 +224,11 @@ class BEVEncoder(nn.Module):
       bev = (bev - mean) * occupied
     if corr_cfg.feature_norm in ("l2", "centre_l2"):
       # Cosine correlation: the cell's feature direction matters, not how many points it pooled.
+      # x / max(|x|, eps) written so that its gradient stays finite at x = 0 (the empty cells of
+      # `centre`): the gradient of a norm at 0 is 0 / 0 (NaN losses, measured).
       bev = bev.astype(jnp.float32)
-      bev = bev / jnp.maximum(jnp.linalg.norm(bev, axis=-1, keepdims=True), L2_EPS)
+      sq = jnp.sum(bev * bev, axis=-1, keepdims=True)
+      bev = bev * jax.lax.rsqrt(jnp.maximum(sq, L2_EPS * L2_EPS))
     return bev.astype(jnp.float32), occupied
 
 
@@ -267,7 +276,8 @@ class BEVOdom(nn.Module):
                                dec.max_dist_m, dtype=compute_dtype(self.cfg.dtype),
                                bn_axis_name=self.bn_axis_name, norm=self.cfg.norm,
                                identity_rotation_init=dec.identity_rotation_init,
-                               input_softmax_temperature=dec.input_softmax_temperature)
+                               input_softmax_temperature=dec.input_softmax_temperature,
+                               pooled_temperature=dec.pooled_temperature)
 
   def encode(self, frames: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
              train: bool) -> tuple[jax.Array, jax.Array]:
@@ -297,7 +307,7 @@ class BEVOdom(nn.Module):
                                     temperature=dec.flow_fit_temperature,
                                     robust_iters=dec.flow_fit_robust_iters,
                                     local=dec.flow_fit_local)
-    return self.decoder(corr, train=train)
+    return self.decoder(corr, corr_valid, train=train)
 
   def __call__(self, images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
                train: bool) -> tuple[dict, dict]:

@@ -4,7 +4,8 @@
       -> BasicBlock(w) -> BasicBlock(2w, /2) -> BasicBlock(2w)               stride 8
       -> 1x1 conv -> D depth logits and C context channels                   [B, H/8, W/8, D + C]
          (x `lift_rows` = k sub-rows per row, depth to space: [B, k H/8, W/8, D + C];
-          the context then adds a linear embedding of each (8 / k) x 8 pixel patch)
+          the context then adds a linear embedding of each (8 / k) x 8 pixel patch or, with
+          `fine_highpass_sigma`, of the patch's mean of the image minus its Gaussian blur)
 
 Stem: "patch4" (default) embeds each 4 x 4 pixel patch with one dense layer (the ConvNeXt stem;
 on XLA CPU a GEMM, ~50x faster than the conv stem's forward + backward at 96 x 320, measured),
@@ -23,11 +24,37 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bevodom_jax.models.resnet import BasicBlock, conv, norm_layer
 
 OUTPUT_STRIDE = 8
 STEMS = ("patch4", "conv5")
+
+
+def _blur_matrix(n: int, sigma: float) -> np.ndarray:
+  """f32[n, n]: 1-D Gaussian blur (radius round(3 sigma), edges replicated) as a matrix."""
+  radius = max(1, int(round(3 * sigma)))
+  offsets = np.arange(-radius, radius + 1)
+  taps = np.exp(-0.5 * (offsets / sigma) ** 2)
+  taps /= taps.sum()
+  m = np.zeros((n, n), np.float64)
+  for i in range(n):
+    np.add.at(m[i], np.clip(i + offsets, 0, n - 1), taps)
+  return m.astype(np.float32)
+
+
+def highpass(images: jax.Array, sigma: float) -> jax.Array:
+  """`images [B, H, W, C]` minus their Gaussian blur (sigma in pixels, per channel, edges
+  replicated): a fixed difference-of-Gaussians that keeps texture and drops the slowly varying
+  colour of the scene. The separable blur is two GEMMs with constant band matrices (a
+  depthwise conv cost 0.4 s per train step on XLA CPU, measured)."""
+  _, height, width, _ = images.shape
+  rows = jnp.asarray(_blur_matrix(height, sigma), images.dtype)
+  cols = jnp.asarray(_blur_matrix(width, sigma), images.dtype)
+  blurred = jnp.einsum("ih,bhwc->biwc", rows, images)
+  blurred = jnp.einsum("jw,biwc->bijc", cols, blurred)
+  return images - blurred
 
 
 def patchify(images: jax.Array, patch: int | tuple[int, int]) -> jax.Array:
@@ -52,6 +79,8 @@ class CompactEncoder(nn.Module):
   norm: str = "group"
   stem: str = "patch4"
   lift_rows: int = 1  # sub-rows per output row (depth to space): rows at stride 8 / lift_rows
+  fine_highpass_sigma: float = 0.0  # > 0: the fine embedding reads cell means of `highpass`
+  zero_init_head: bool = False  # the 1x1 head starts at 0: depth = the prior, context = fine
   dtype: Any = jnp.float32
   bn_axis_name: str | None = None
 
@@ -74,7 +103,9 @@ class CompactEncoder(nn.Module):
     x = BasicBlock(2 * self.width, 2, **block, name="block2")(x, train=train)
     x = BasicBlock(2 * self.width, **block, name="block3")(x, train=train)
     channels = self.depth_bins + self.context_channels
-    out = nn.Conv(self.lift_rows * channels, (1, 1), dtype=self.dtype, name="head")(x)
+    head_init = nn.initializers.zeros if self.zero_init_head else nn.initializers.lecun_normal()
+    out = nn.Conv(self.lift_rows * channels, (1, 1), dtype=self.dtype, kernel_init=head_init,
+                  name="head")(x)
     if self.lift_rows > 1:  # [B, h, w, k C'] -> [B, h k, w, C']: sub-row s of row i is row k i + s
       batch, h, w, _ = out.shape
       out = out.reshape(batch, h, w, self.lift_rows, channels).transpose(0, 1, 3, 2, 4)
@@ -84,6 +115,17 @@ class CompactEncoder(nn.Module):
       # Texture at the lifted rows' own resolution: a linear embedding of each (8 / k) x 8 pixel
       # patch added to the context (the stride-8 blocks alone carry little of where in their
       # 8 rows the texture lies; DESIGN.md "Learning on CPU").
-      fine = patchify(images, (OUTPUT_STRIDE // self.lift_rows, OUTPUT_STRIDE))
+      cell = (OUTPUT_STRIDE // self.lift_rows, OUTPUT_STRIDE)
+      if self.fine_highpass_sigma > 0:
+        # A fixed band-pass: the mean over each lifted cell of the image minus its blur. At
+        # cell scale the texture of the road is the same in both frames wherever it lands
+        # (pixel-level detail is not: it shifts within the cell), so the BEV maps correlate at
+        # the true shift from step 0 (DESIGN.md "Learning on CPU", fourth round).
+        hp = highpass(jax.lax.stop_gradient(images), self.fine_highpass_sigma)
+        batch, height, width, chans = hp.shape
+        fine = patchify(hp, cell).reshape(batch, -(-height // cell[0]), -(-width // cell[1]),
+                                           cell[0] * cell[1], chans).mean(-2)
+      else:
+        fine = patchify(images, cell)
       context = context + nn.Dense(self.context_channels, dtype=self.dtype, name="fine_patch")(fine)
     return depth_logits, context

@@ -42,6 +42,26 @@ def pose_matrix(pose: dict) -> jax.Array:
   return jnp.stack(rows, axis=-2)  # [B, 4, 4]
 
 
+def pooled_matching(corr: jax.Array, corr_valid: jax.Array | None,
+                    temperature: float) -> jax.Array:
+  """f32[B, 2 K] of corr f32[B, X, Y, K]: over the cells whose every shift is valid, the mean of
+  the per-cell softmax(corr / T) (a vote over the shifts) and the softmax of the mean corr / T.
+
+  Every ground cell moves by nearly the same shift, so the match lives in these sums over the
+  map, while a cell alone is noisy (experiments.matchability --model); both are linear in what
+  a translation read-out needs, so the MLP does not have to learn an argmax per cell.
+  """
+  corr = corr.astype(jnp.float32)
+  if corr_valid is None:
+    weight = jnp.ones(corr.shape[:3], jnp.float32)
+  else:
+    weight = jnp.all(corr_valid > 0, axis=-1).astype(jnp.float32)  # [B, X, Y]
+  total = jnp.sum(weight, axis=(1, 2))[:, None] + 1e-6  # [B, 1]
+  votes = jnp.einsum("bxy,bxyk->bk", weight, jax.nn.softmax(corr / temperature, -1)) / total
+  mean_corr = jnp.einsum("bxy,bxyk->bk", weight, corr) / total
+  return jnp.concatenate([votes, jax.nn.softmax(mean_corr / temperature, -1)], axis=-1)
+
+
 class PoseDecoder(nn.Module):
   """`__call__(corr f32[B, X, Y, K], train=) -> {"xy": f32[B, 2], "cossin": f32[B, 2]}`."""
 
@@ -57,14 +77,19 @@ class PoseDecoder(nn.Module):
   norm: str = "batch"
   identity_rotation_init: bool = False
   input_softmax_temperature: float = 0.0
+  pooled_temperature: float = 0.0
 
   @nn.compact
-  def __call__(self, corr: jax.Array, *, train: bool) -> dict:
+  def __call__(self, corr: jax.Array, corr_valid: jax.Array | None = None, *,
+               train: bool) -> dict:
     if len(self.conv_channels) != len(self.conv_strides):
       raise ValueError(f"model.decoder: conv_channels {tuple(self.conv_channels)} and "
                        f"conv_strides {tuple(self.conv_strides)} must have the same length")
     if corr.ndim != 4:
       raise ValueError(f"PoseDecoder: expected corr f32[B, X, Y, K], got shape {corr.shape}")
+    pooled = None
+    if self.pooled_temperature > 0:
+      pooled = pooled_matching(corr, corr_valid, self.pooled_temperature)
     if self.input_softmax_temperature > 0:
       corr = jax.nn.softmax(corr.astype(jnp.float32) / self.input_softmax_temperature, axis=-1)
     x = corr.astype(self.dtype)
@@ -84,6 +109,8 @@ class PoseDecoder(nn.Module):
       else:
         x = nn.relu(x)
     x = x.reshape(x.shape[0], -1)  # [B, X' Y' C']
+    if pooled is not None:
+      x = jnp.concatenate([x, pooled.astype(self.dtype)], axis=-1)
     x = nn.leaky_relu(nn.Dense(self.mlp_width, dtype=self.dtype, name="fc1")(x), 0.01)
     heads = {}
     for head in ("trans", "rot"):
