@@ -56,6 +56,10 @@ class DataConfig:
   # A pair is "large rotation" when its |yaw| lies in this band (degrees).
   rotation_min_deg: float = 15.0
   rotation_max_deg: float = 45.0
+  # Chance that a training pair is seen mirrored left-right (images flipped, K and cam_to_ego
+  # mirrored, (x, y, yaw) -> (x, -y, -yaw)): left and right turns equally often whatever the
+  # drives' balance. 0 = the authors' setup (no augmentation); DESIGN.md deviation 18.
+  mirror_prob: float = 0.0
   # Evaluation: consecutive pairs of the sequence subsampled every `eval_frame_step` frames;
   # per-sequence overrides as "09:2,10:3" (the authors' KITTI protocol).
   eval_frame_step: int = 2
@@ -192,6 +196,11 @@ class DecoderConfig:
   # has a local minimum at 180 deg (|sin| is V-shaped there), where GroupNorm-decoder runs got
   # stuck (DESIGN.md, "Learning on CPU"). False: the authors' default init.
   identity_rotation_init: bool = False
+  # With identity_rotation_init: the variance scale (fan-in, normal) of the rotation head's last
+  # kernel. Tiny (1e-4) starts every yaw at ~0 but starves the head's hidden layer of gradient:
+  # at 1,000 steps its units were nearly all in the leaky side and the `cpu` network output one
+  # turn direction only (DESIGN.md, "Learning on CPU", fifth round).
+  rotation_kernel_scale: float = 1e-4
   # > 0: the decoder reads softmax(corr / T) over the shifts of each cell (a per-cell matching
   # distribution, what the flow loss supervises) instead of the raw correlation. 0: raw (paper).
   input_softmax_temperature: float = 0.0

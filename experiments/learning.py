@@ -63,9 +63,15 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "uniform-pairs": ("data.rotation_prob=0", "data.pair_max_frames=6"),
     # Lifted rows 2 px apart whose context starts as a fixed band-pass of the image (cell means
     # of image - blur) under a zero-initialised head, so the correlation follows the motion at
-    # init (experiments.matchability --model); centred, L2-normalised BEV cells.
+    # init (experiments.matchability --model); centred, L2-normalised BEV cells. Part of the
+    # `cpu` preset since the fifth round (a no-op on it); `pre-band` undoes it.
     "band": ("model.encoder.lift_rows=4", "model.encoder.fine_highpass_sigma=3",
              "model.encoder.zero_init_head=true", "model.correlation.feature_norm=centre_l2"),
+    "pre-band": ("model.encoder.lift_rows=1", "model.encoder.fine_highpass_sigma=0",
+                 "model.encoder.zero_init_head=false", "model.correlation.feature_norm=none"),
+    "no-mirror": ("data.mirror_prob=0",),
+    "no-ema": ("train.ema_decay=0",),
+    "rot-init-tiny": ("model.decoder.rotation_kernel_scale=0.0001",),
     "log-bins": ("model.lss.depth_spacing=log", "model.lss.depth_log_bins=32",
                  "model.lss.depth_max_m=40"),
 }

@@ -43,6 +43,7 @@ from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import geometry
 from bevodom_jax import lss
 from bevodom_jax import models
+from bevodom_jax import poses
 from bevodom_jax.eval import predict
 from bevodom_jax.train import losses
 from data_prep import kitti_layout
@@ -104,9 +105,8 @@ def pair_shift_errors(seq, lss_cfg, image_hw: tuple[int, int], stride: tuple[int
 
 
 def _rel_3dof(ego: np.ndarray, t: int, step: int) -> np.ndarray:
-  """f32[1, 3] (x, y, yaw) of frame t + step in frame t (the targets' T_{t+1<-t})."""
-  T = np.linalg.inv(ego[t]) @ ego[t + step]
-  return np.array([[T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])]], np.float32)
+  """f32[1, 3] (x, y, yaw) of T_{t+step<-t} = inv(E_{t+step}) E_t (the targets' convention)."""
+  return poses.se3_to_3dof(np.linalg.inv(ego[t + step]) @ ego[t])[None].astype(np.float32)
 
 
 def model_shift_errors(seq, cfg, frame_step: int, every: int, seed: int = 0) -> np.ndarray:

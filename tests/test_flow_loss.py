@@ -10,6 +10,8 @@ import pytest
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation
+from bevodom_jax import lss as lss_lib
+from bevodom_jax import poses
 from bevodom_jax.reference import losses as ref_losses
 from bevodom_jax.train import losses
 
@@ -24,15 +26,36 @@ def test_flow_targets_match_reference_under_jit():
   np.testing.assert_allclose(np.asarray(got), want, atol=2e-5)
 
 
+def _planar_pose(x, y, yaw):
+  E = np.eye(4)
+  E[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+  E[:2, 3] = x, y
+  return E
+
+
 def test_flow_targets_physics():
+  """From two ego poses, in the data's convention (rel_3dof = T_{t+1<-t} = inv(E_{t+1}) E_t):
+  the world point under cell centre p of frame t, seen from frame t+1."""
   # Driving 1.6 m (2 cells) straight ahead: every static cell comes 2 cells closer.
-  flow = np.asarray(losses.flow_targets(jnp.array([[1.6, 0.0, 0.0]]), LSS))
+  forward = poses.se3_to_3dof(np.linalg.inv(_planar_pose(1.6, 0, 0)) @ np.eye(4))
+  np.testing.assert_allclose(forward, [-1.6, 0.0, 0.0], atol=1e-12)
+  flow = np.asarray(losses.flow_targets(jnp.asarray(forward[None], jnp.float32), LSS))
   np.testing.assert_allclose(flow[..., 0], -2.0, atol=1e-5)
   np.testing.assert_allclose(flow[..., 1], 0.0, atol=1e-5)
   # Turning left on the spot: a point straight ahead moves to the right (negative y).
   lss = dataclasses.replace(LSS, crop_y0=63, crop_shape=(12, 2))  # y cells -0.8.. and 0..0.8 m
-  flow = np.asarray(losses.flow_targets(jnp.array([[0.0, 0.0, 0.1]]), lss))
+  left = poses.se3_to_3dof(np.linalg.inv(_planar_pose(0, 0, 0.1)) @ np.eye(4))
+  flow = np.asarray(losses.flow_targets(jnp.asarray(left[None], jnp.float32), lss))
   assert np.all(flow[0, 4:, :, 1] < 0)
+  # Any planar motion: p -> inv(E_{t+1}) E_t p, with 4 x 4 matrices.
+  E0, E1 = _planar_pose(3.0, -2.0, 0.7), _planar_pose(4.1, -1.5, 0.78)
+  rel = poses.se3_to_3dof(np.linalg.inv(E1) @ E0)
+  flow = np.asarray(losses.flow_targets(jnp.asarray(rel[None], jnp.float32), LSS))[0]
+  px, py = (np.asarray(a) for a in lss_lib.crop_cell_centres(LSS))
+  for i, j in [(0, 0), (5, 7), (11, 19), (3, 12)]:
+    p = np.array([px[i, j], py[i, j], 0.0, 1.0])
+    q = np.linalg.inv(E1) @ E0 @ p
+    np.testing.assert_allclose(flow[i, j], (q[:2] - p[:2]) / LSS.cell_m, atol=1e-4)
 
 
 def test_soft_target_is_bilinear_and_sums_to_one():
@@ -76,7 +99,7 @@ def test_flow_loss_prefers_the_true_shift():
   corr_true = correlation.local_correlation(jnp.asarray(f1), jnp.asarray(f2), r) / 8
   corr_none = correlation.local_correlation(jnp.asarray(f1), jnp.asarray(f1), r) / 8
   valid = jnp.ones_like(corr_true)
-  moved = jnp.array([[1.6, 0.0, 0.0]])
+  moved = jnp.array([[-1.6, 0.0, 0.0]])  # T_{t+1<-t} of driving 1.6 m ahead
   loss_true, _ = losses.correlation_flow_loss(corr_true, valid, moved, lss, r, cfg)
   loss_none, _ = losses.correlation_flow_loss(corr_none, valid, moved, lss, r, cfg)
   assert float(loss_true) < float(loss_none) - 0.5

@@ -124,6 +124,58 @@ def test_native_size_images_are_bit_exact(dataset):
                              rtol=0, atol=1e-6)
 
 
+def _project(K, cam_to_ego, p_ego):
+  """Pixel (u, v) of the ego-frame point p through a pinhole camera (loop-free twin)."""
+  q = np.linalg.inv(cam_to_ego) @ np.append(p_ego, 1.0)
+  return np.array([K[0, 0] * q[0] / q[2] + K[0, 1] * q[1] / q[2] + K[0, 2],
+                   K[1, 1] * q[1] / q[2] + K[1, 2]])
+
+
+def test_mirrored_pairs_are_the_pairs_of_the_mirrored_world(dataset):
+  """data.mirror_prob = 1: every pair flipped left-right, its camera the mirror image of the
+  original (a point (x, y, z) seen at u appears, as (x, -y, z), at W - 1 - u) and its motion
+  (x, -y, -yaw); the pairs drawn are the same as without mirroring."""
+  _, out, _ = dataset
+  data = dataclasses.replace(DATA, image_hw=SIZE[::-1])
+  plain = next(ip.train_dataset(out, data, global_batch=4, seed=3))
+  mirrored = next(ip.train_dataset(out, dataclasses.replace(data, mirror_prob=1.0),
+                                   global_batch=4, seed=3))
+  np.testing.assert_array_equal(mirrored["frame_ids"], plain["frame_ids"])
+  np.testing.assert_array_equal(mirrored["images"], plain["images"][:, :, :, ::-1])
+  np.testing.assert_allclose(mirrored["rel_3dof"], plain["rel_3dof"] * [1, -1, -1], atol=1e-7)
+  flip_y = np.diag([1.0, -1.0, 1.0, 1.0])
+  width = SIZE[0]
+  rng = np.random.default_rng(0)
+  # A rig with a lateral offset and a small roll, so that the mirrored extrinsic differs.
+  c, s = np.cos(0.05), np.sin(0.05)
+  rig = CAM_TO_EGO.astype(np.float64) @ np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0],
+                                                  [0, 0, 0, 1]])
+  rig[:3, 3] = [1.2, 0.3, 1.6]
+  example = {"images": plain["images"][0], "K": plain["K"][0], "cam_to_ego": rig,
+             "rel_3dof": plain["rel_3dof"][0], "rel_6dof": plain["rel_6dof"][0]}
+  tf = ip.import_tf()
+  got = {k: np.asarray(v) for k, v in ip._mirror_example(
+      tf, {k: tf.constant(np.asarray(v, np.float32)) for k, v in example.items()}).items()}
+  np.testing.assert_allclose(got["rel_6dof"], flip_y @ example["rel_6dof"] @ flip_y, atol=1e-6)
+  assert abs(np.linalg.det(got["cam_to_ego"][:3, :3]) - 1.0) < 1e-5
+  for _ in range(20):
+    p = np.array([rng.uniform(4, 30), rng.uniform(-8, 8), rng.uniform(-1, 2)])
+    u, v = _project(example["K"], rig, p)
+    u2, v2 = _project(got["K"], got["cam_to_ego"], flip_y[:3, :3] @ p)
+    np.testing.assert_allclose([u2, v2], [width - 1 - u, v], atol=2e-3)
+
+
+def test_mirror_rate_and_range(dataset):
+  _, out, _ = dataset
+  info = spec.read_manifest(out)
+  plan = ip.TrainPlan(info, dataclasses.replace(DATA, mirror_prob=0.5), seed=0)
+  flags = np.concatenate([g.mirror for e in range(4) for g in plan.epoch(e)])
+  assert 0.35 < flags.mean() < 0.65, flags.mean()
+  assert not np.concatenate([g.mirror for g in ip.TrainPlan(info, DATA, seed=0).epoch(0)]).any()
+  with pytest.raises(ValueError, match="data.mirror_prob"):
+    ip.TrainPlan(info, dataclasses.replace(DATA, mirror_prob=1.5), seed=0)
+
+
 @pytest.mark.parametrize("direction,max_frames", [("both", 0), ("forward", 0), ("forward", 2)])
 def test_pair_candidates_match_data_prep_pairs(dataset, direction, max_frames):
   _, out, _ = dataset

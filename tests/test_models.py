@@ -422,7 +422,10 @@ def test_cpu_compact_model_shapes_and_groupnorm_is_per_example():
   apply = jax.jit(functools.partial(model.apply, train=True))
   pose, aux = apply(variables, images, K, cam_to_ego)
   r = cfg.model.correlation.max_shift
-  assert aux["depth_probs"].shape == (2, 2, height // 8, width // 8, cfg.model.lss.num_depth_bins)
+  row_stride, col_stride = cfg.model.encoder.lift_stride
+  assert (row_stride, col_stride) == (2, 8)  # four lifted rows per stride-8 feature row
+  assert aux["depth_probs"].shape == (2, 2, height // row_stride, width // col_stride,
+                                      cfg.model.lss.num_depth_bins)
   assert aux["bev"].shape == (2, 2, 48 + 2 * r, 64 + 2 * r, 32)
   assert aux["corr"].shape == aux["corr_valid"].shape == (2, 48, 64, (2 * r + 1) ** 2)
   valid = np.asarray(aux["corr_valid"])
@@ -500,9 +503,8 @@ def test_fine_band_pass_is_cell_mean_of_image_minus_gaussian_blur():
 
 
 def test_cpu_model_with_sub_rows_lifts_finer_rows():
-  cfg = kitti_configs.get_config("cpu")
-  cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder=dataclasses.replace(
-      cfg.model.encoder, lift_rows=4)))
+  cfg = kitti_configs.get_config("cpu")  # the preset lifts 4 rows per feature row
+  assert cfg.model.encoder.lift_rows == 4
   model = models.build_model(cfg.model)
   height, width = 64, 96
   K, cam_to_ego = _camera(1, (height, width))
@@ -615,3 +617,20 @@ def test_pooled_matching_matches_loops():
   assert (shapes["params"]["decoder"]["fc1"]["kernel"].shape[0]
           == plain["params"]["decoder"]["fc1"]["kernel"].shape[0] + 2 * k)
 
+
+
+@pytest.mark.parametrize("scale", [1e-4, 0.1])
+def test_identity_rotation_init_starts_near_the_identity_at_the_kernel_scale(scale):
+  """decoder.identity_rotation_init: rot_fc2 bias (1, 0), kernel ~ N(0, scale / fan_in)."""
+  from bevodom_jax.models.pose_decoder import PoseDecoder
+  dec = PoseDecoder((8, 8), (1, 2), False, False, 64, 64, 4.0, identity_rotation_init=True,
+                    rotation_kernel_scale=scale)
+  corr = jnp.asarray(np.random.default_rng(0).normal(size=(4, 12, 16, 9)), jnp.float32)
+  variables = dec.init(jax.random.key(0), corr, train=False)
+  head = variables["params"]["rot_fc2"]
+  np.testing.assert_array_equal(np.asarray(head["bias"]), [1.0, 0.0])
+  kernel = np.asarray(head["kernel"])  # [64, 2]
+  assert 0.6 < kernel.std() / np.sqrt(scale / 64) < 1.4
+  pose = dec.apply(variables, corr, train=False)
+  yaw = np.degrees(np.arctan2(pose["cossin"][:, 1], pose["cossin"][:, 0]))
+  assert np.all(np.abs(yaw) < 45.0)

@@ -88,6 +88,7 @@ def _options(tf, data_cfg: DataConfig):
 
 _MASK64 = (1 << 64) - 1
 _PURPOSE_SHARD_ORDER, _PURPOSE_PAIR_ORDER, _PURPOSE_LIST, _PURPOSE_PICK = 1, 2, 3, 4
+_PURPOSE_MIRROR = 5
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -171,6 +172,7 @@ class _Group:
   files: tuple[str, ...]
   pairs: np.ndarray  # i32[P, 2] local frame indices in the group's concatenated frames
   from_rot: np.ndarray  # bool[P]
+  mirror: np.ndarray  # bool[P]: the pair is seen mirrored left-right (`data.mirror_prob`)
 
 
 class TrainPlan:
@@ -180,6 +182,9 @@ class TrainPlan:
                process_index: int = 0, process_count: int = 1):
     if not 0 <= process_index < process_count:
       raise ValueError(f"process_index {process_index} not in [0, {process_count})")
+    if not 0.0 <= data_cfg.mirror_prob <= 1.0:
+      raise ValueError(f"data.mirror_prob: expected a probability in [0, 1], got "
+                       f"{data_cfg.mirror_prob}")
     shards = [s for name in data_cfg.train_sequences for s in info.sequence(name).shards]
     mine = shards[process_index::process_count]
     if not mine:
@@ -214,21 +219,22 @@ class TrainPlan:
     groups = []
     for g0 in range(0, len(order), self.group_shards):
       members = [self.shards[k] for k in order[g0:g0 + self.group_shards]]
-      pairs, from_rot, keys = [], [], []
+      pairs, from_rot, mirror, keys = [], [], [], []
       offset = 0
       for s in members:
         u = [hash_uniform(self.seed, epoch, purpose, s.seq_id, s.frame_index)
-             for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER)]
+             for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER, _PURPOSE_MIRROR)]
         j, rot = sample_partners(s.near, s.rot, self.data_cfg.rotation_prob, u[0], u[1])
         i = np.flatnonzero(j >= 0)
         pairs.append(np.stack([i + offset, j[i] + offset], 1))
         from_rot.append(rot[i])
+        mirror.append(u[3][i] < self.data_cfg.mirror_prob)
         keys.append(u[2][i])
         offset += s.num_frames
       perm = np.argsort(np.concatenate(keys), kind="stable")
       groups.append(_Group(tuple(s.file for s in members),
                            np.concatenate(pairs).astype(np.int32)[perm],
-                           np.concatenate(from_rot)[perm]))
+                           np.concatenate(from_rot)[perm], np.concatenate(mirror)[perm]))
     return groups
 
   def stream(self, start_example: int = 0) -> Iterator[_Group]:
@@ -239,7 +245,8 @@ class TrainPlan:
         if skip >= len(g.pairs):
           skip -= len(g.pairs)
           continue
-        yield _Group(g.files, g.pairs[skip:], g.from_rot[skip:]) if skip else g
+        yield (_Group(g.files, g.pairs[skip:], g.from_rot[skip:], g.mirror[skip:]) if skip
+               else g)
         skip = 0
       epoch += 1
 
@@ -324,9 +331,9 @@ def _empty_frame(tf, image_hw):
 
 
 def _pair_fn(tf) -> Callable:
-  """(frames dict [F, ...], ij i32[2]) -> one example dict (images still uint8)."""
+  """(frames dict [F, ...], ij i32[2], mirrored bool) -> one example dict (images still uint8)."""
 
-  def make(frames, ij):
+  def make(frames, ij, mirrored=False):
     # The TF twin of `poses.relative_3dof(p_i, p_j, wrap=poses.wrap_yaw_atan2)` and of
     # `poses.relative_pose(E_i, E_j)` (the NumPy ground truth in `sequence_ground_truth`).
     i, j = ij[0], ij[1]
@@ -339,7 +346,7 @@ def _pair_fn(tf) -> Callable:
     rj_t = tf.transpose(ej[:3, :3])
     inv_ej = tf.concat([tf.concat([rj_t, -rj_t @ ej[:3, 3:]], 1),
                         tf.constant([[0.0, 0.0, 0.0, 1.0]], tf.float64)], 0)
-    return {
+    example = {
         "images": tf.gather(frames["image"], ij),
         "K": frames["K"][i],
         "cam_to_ego": frames["cam_to_ego"][i],
@@ -349,8 +356,32 @@ def _pair_fn(tf) -> Callable:
         "frame_ids": tf.stack([frames["frame_index"][i], frames["frame_index"][j]]),
         "mask": tf.constant(True),
     }
+    return tf.cond(tf.convert_to_tensor(mirrored), lambda: _mirror_example(tf, example),
+                   lambda: example)
 
   return make
+
+
+def _mirror_example(tf, example: dict) -> dict:
+  """The pair as seen in the world mirrored about the ego x-z plane (y -> -y).
+
+  Pixel u -> W - 1 - u (pixel centres) is exactly the image of the mirrored world through the
+  camera cam_to_ego' = M_e cam_to_ego M_c, K' = K with cx' = W - 1 - cx and the skew negated
+  (M_e = diag(1, -1, 1, 1) in ego axes, M_c = diag(-1, 1, 1, 1) in camera axes; both have
+  det -1, so cam_to_ego' is a proper rigid transform); the motion becomes M_e T M_e, i.e.
+  (x, y, yaw) -> (x, -y, -yaw). Left and right turns trade places (DESIGN.md, deviation 18).
+  """
+  width = tf.cast(tf.shape(example["images"])[2], tf.float32)
+  m_e = tf.constant(np.diag([1.0, -1.0, 1.0, 1.0]), tf.float32)
+  m_c = tf.constant(np.diag([-1.0, 1.0, 1.0, 1.0]), tf.float32)
+  K = example["K"]
+  K = tf.tensor_scatter_nd_update(K, [[0, 1], [0, 2]], [-K[0, 1], width - 1.0 - K[0, 2]])
+  return dict(example,
+              images=tf.reverse(example["images"], axis=[2]),
+              K=K,
+              cam_to_ego=m_e @ example["cam_to_ego"] @ m_c,
+              rel_3dof=example["rel_3dof"] * tf.constant([1.0, -1.0, -1.0]),
+              rel_6dof=m_e @ example["rel_6dof"] @ m_e)
 
 
 def _normalize_fn(tf, normalize: bool):
@@ -421,10 +452,11 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
     for g in plan.stream(start_example):
       n = sum(s.num_frames for s in plan.shards if s.file in g.files)
       yield {"files": np.array(g.files, dtype=object), "pad": np.int64(group_frames - n),
-             "pairs": g.pairs}
+             # (i, j, mirrored) per pair
+             "pairs": np.concatenate([g.pairs, g.mirror[:, None].astype(np.int32)], 1)}
 
   sig = {"files": tf.TensorSpec([None], tf.string), "pad": tf.TensorSpec([], tf.int64),
-         "pairs": tf.TensorSpec([None, 2], tf.int32)}
+         "pairs": tf.TensorSpec([None, 3], tf.int32)}
   decode = _decode_fn(tf, tuple(data_cfg.image_hw), tuple(data_cfg.image_rows))
   empty = _empty_frame(tf, tuple(data_cfg.image_hw))
 
@@ -446,7 +478,8 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
   make_pair = _pair_fn(tf)
 
   def pairs_of(group, pair_list):
-    return tf.data.Dataset.from_tensor_slices(pair_list).map(lambda ij: make_pair(group, ij))
+    return tf.data.Dataset.from_tensor_slices(pair_list).map(
+        lambda ijm: make_pair(group, ijm[:2], ijm[2] > 0))
 
   ds = (tf.data.Dataset.zip(frames, pair_lists)
         .flat_map(pairs_of)

@@ -276,6 +276,7 @@ class BEVOdom(nn.Module):
                                dec.max_dist_m, dtype=compute_dtype(self.cfg.dtype),
                                bn_axis_name=self.bn_axis_name, norm=self.cfg.norm,
                                identity_rotation_init=dec.identity_rotation_init,
+                               rotation_kernel_scale=dec.rotation_kernel_scale,
                                input_softmax_temperature=dec.input_softmax_temperature,
                                pooled_temperature=dec.pooled_temperature)
 

@@ -2,7 +2,7 @@
 
     corr [B, X, Y, K] --softmax(corr / T)--> expected shift per cell (cells), weight per cell
     crop cell centres p (ego t) + shift -> q (where p's content sits in ego t+1)
-    weighted 2-D Procrustes of q ~ R^T (p - t) (+ robust re-weighting) -> (x, y, yaw) T_{t+1<-t}
+    weighted 2-D Procrustes of q ~ R p + t (+ robust re-weighting) -> (x, y, yaw) T_{t+1<-t}
 
 Every cell on the ground moves by the same rigid motion, so once the flow loss has taught the
 correlation the per-cell shift, a least-squares fit over the cells reads the motion out with no
@@ -64,15 +64,15 @@ def expected_flow(corr: jax.Array, corr_valid: jax.Array | None, max_shift: int,
 
 
 def fit_planar_motion(p: jax.Array, q: jax.Array, weight: jax.Array) -> jax.Array:
-  """Weighted least-squares rigid motion (x, y, yaw) with q ~ R(yaw)^T (p - t).
+  """Weighted least-squares rigid motion (x, y, yaw) with q ~ R(yaw) p + t.
 
   Args:
     p, q: f32[B, N, 2] points in ego t and the same points in ego t+1 (metres).
     weight: f32[B, N] >= 0.
   Returns:
-    f32[B, 4] (x, y, cos yaw, sin yaw): the motion T_{t+1<-t} of the GT convention. Closed form:
-    with centroids mp, mq and centred a, b, the rotation A = R^T that best maps a to b has angle
-    atan2(sum w (a x b), sum w (a . b)); then t = mp - R mq.
+    f32[B, 4] (x, y, cos yaw, sin yaw): T_{t+1<-t} of the GT convention (it maps points of
+    frame t into frame t+1). Closed form: with centroids mp, mq and centred a, b, the rotation
+    R that best maps a to b has angle atan2(sum w (a x b), sum w (a . b)); then t = mq - R mp.
   """
   w = weight.astype(jnp.float32)[..., None]  # [B, N, 1]
   total = jnp.sum(w, axis=1) + WEIGHT_EPS  # [B, 1]
@@ -83,20 +83,18 @@ def fit_planar_motion(p: jax.Array, q: jax.Array, weight: jax.Array) -> jax.Arra
   dot = jnp.sum(w[..., 0] * (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]), axis=1)  # [B]
   cross = jnp.sum(w[..., 0] * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]), axis=1)
   norm = jnp.sqrt(dot * dot + cross * cross + NORM_EPS)
-  # A = R^T rotates by -yaw: cos yaw = dot / norm, sin yaw = -cross / norm.
-  c, s = dot / norm, -cross / norm
-  tx = mp[:, 0] - (c * mq[:, 0] - s * mq[:, 1])
-  ty = mp[:, 1] - (s * mq[:, 0] + c * mq[:, 1])
+  c, s = dot / norm, cross / norm
+  tx = mq[:, 0] - (c * mp[:, 0] - s * mp[:, 1])
+  ty = mq[:, 1] - (s * mp[:, 0] + c * mp[:, 1])
   return jnp.stack([tx, ty, c, s], axis=-1)
 
 
 def residual_reweight(p: jax.Array, q: jax.Array, weight: jax.Array, motion: jax.Array,
                       scale_m: float) -> jax.Array:
-  """Cauchy re-weighting: weight / (1 + (|q - R^T (p - t)| / scale_m)^2)."""
+  """Cauchy re-weighting: weight / (1 + (|q - (R p + t)| / scale_m)^2)."""
   tx, ty, c, s = (motion[:, i, None] for i in range(4))
-  dx, dy = p[..., 0] - tx, p[..., 1] - ty
-  res_x = c * dx + s * dy - q[..., 0]
-  res_y = -s * dx + c * dy - q[..., 1]
+  res_x = c * p[..., 0] - s * p[..., 1] + tx - q[..., 0]
+  res_y = s * p[..., 0] + c * p[..., 1] + ty - q[..., 1]
   return weight / (1.0 + (res_x * res_x + res_y * res_y) / (scale_m * scale_m))
 
 

@@ -76,6 +76,7 @@ class PoseDecoder(nn.Module):
   bn_axis_name: str | None = None
   norm: str = "batch"
   identity_rotation_init: bool = False
+  rotation_kernel_scale: float = 1e-4
   input_softmax_temperature: float = 0.0
   pooled_temperature: float = 0.0
 
@@ -117,7 +118,8 @@ class PoseDecoder(nn.Module):
       h = nn.leaky_relu(nn.Dense(self.head_width, dtype=self.dtype, name=f"{head}_fc1")(x), 0.01)
       init = {}
       if head == "rot" and self.identity_rotation_init:
-        init = dict(kernel_init=nn.initializers.variance_scaling(1e-4, "fan_in", "normal"),
+        init = dict(kernel_init=nn.initializers.variance_scaling(self.rotation_kernel_scale,
+                                                                 "fan_in", "normal"),
                     bias_init=lambda key, shape, dtype: jnp.array([1.0, 0.0], dtype))
       heads[head] = nn.Dense(2, dtype=self.dtype, name=f"{head}_fc2", **init)(h)
     return postprocess_heads(heads["trans"], heads["rot"], self.max_dist_m)

@@ -65,7 +65,8 @@ def pose_to_3dof(xy, cossin):
 def flow_targets(rel_3dof, grid_min, cell, crop_x0, crop_y0, crop_shape):
   """GT shift (cells) of every crop cell's centre, one cell at a time: f64[B, X, Y, 2].
 
-  The static point at the cell centre p (frame t) is at q = R(yaw)^T (p - t) in frame t+1."""
+  The static point at the cell centre p (frame t) is at q = T_{t+1<-t} p = R(yaw) p + t in
+  frame t+1, (x, y, yaw) = rel_3dof = T_{t+1<-t}."""
   rel_3dof = np.asarray(rel_3dof, np.float64)
   num_x, num_y = crop_shape
   out = np.zeros((rel_3dof.shape[0], num_x, num_y, 2))
@@ -76,8 +77,8 @@ def flow_targets(rel_3dof, grid_min, cell, crop_x0, crop_y0, crop_shape):
       for j in range(num_y):
         px = grid_min[0] + (crop_x0 + i + 0.5) * cell
         py = grid_min[1] + (crop_y0 + j + 0.5) * cell
-        qx = c * (px - tx) + s * (py - ty)
-        qy = -s * (px - tx) + c * (py - ty)
+        qx = px * c - py * s + tx
+        qy = px * s + py * c + ty
         out[b, i, j] = ((qx - px) / cell, (qy - py) / cell)
   return out
 
@@ -123,7 +124,7 @@ def flow_fit_pose(corr, corr_valid, centres_xy, cell_m: float, max_shift: int,
   by the SVD form (Kabsch) instead of the closed 2-D angle.
 
   corr, corr_valid: [B, X, Y, K]; centres_xy: [X, Y, 2] crop cell centres (metres).
-  Returns [B, 4] (x, y, cos yaw, sin yaw) of T_{t+1<-t}, with q ~ R^T (p - t).
+  Returns [B, 4] (x, y, cos yaw, sin yaw) of T_{t+1<-t}, with q ~ R p + t.
   """
   corr = np.asarray(corr, np.float64)
   valid = np.ones_like(corr) if corr_valid is None else np.asarray(corr_valid, np.float64)
@@ -163,11 +164,10 @@ def flow_fit_pose(corr, corr_valid, centres_xy, cell_m: float, max_shift: int,
       mq = (weights[:, None] * qs).sum(0) / weights.sum()
       h = sum(weights[n] * np.outer(ps[n] - mp, qs[n] - mq) for n in range(len(ws)))
       u, _, vt = np.linalg.svd(h)
-      a = vt.T @ np.diag([1.0, np.linalg.det(vt.T @ u.T)]) @ u.T  # q - mq ~ A (p - mp), A = R^T
-      rot = a.T
-      t = mp - rot @ mq
+      rot = vt.T @ np.diag([1.0, np.linalg.det(vt.T @ u.T)]) @ u.T  # q - mq ~ R (p - mp)
+      t = mq - rot @ mp
       if it < robust_iters:
-        res = np.array([np.linalg.norm(a @ (ps[n] - t) - qs[n]) for n in range(len(ws))])
+        res = np.array([np.linalg.norm(rot @ ps[n] + t - qs[n]) for n in range(len(ws))])
         weights = ws / (1.0 + (res / cell_m) ** 2)
     out[b] = [t[0], t[1], rot[0, 0], rot[1, 0]]
   return out

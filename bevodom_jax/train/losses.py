@@ -91,8 +91,9 @@ def flow_targets(rel_3dof: jax.Array, lss_cfg: config_lib.LSSConfig) -> jax.Arra
   """GT shift, in cells, of the content of every crop cell from frame t to frame t+1.
 
   A static point at the centre p of crop cell (i, j) (ego frame t, x forward, y left) is seen
-  from frame t+1 at p' = R(yaw)^T (p - t), with (x, y, yaw) = `rel_3dof` the motion of the
-  vehicle (T_{t+1<-t} of the targets); the shift is (p' - p) / cell. Planar motion: the same for
+  from frame t+1 at p' = R(yaw) p + t, with (R, t) = `rel_3dof` the targets' T_{t+1<-t} =
+  inv(E_{t+1}) E_t, which maps points of frame t into frame t+1 (driving forward gives t_x < 0
+  and static content comes nearer); the shift is (p' - p) / cell. Planar motion: the same for
   every height, so every cell of the ground plane has one.
 
   Args:
@@ -107,8 +108,8 @@ def flow_targets(rel_3dof: jax.Array, lss_cfg: config_lib.LSSConfig) -> jax.Arra
   rel = rel_3dof.astype(jnp.float32)
   tx, ty = rel[:, 0, None, None], rel[:, 1, None, None]
   c, s = jnp.cos(rel[:, 2])[:, None, None], jnp.sin(rel[:, 2])[:, None, None]
-  qx = c * (px - tx) + s * (py - ty)  # R^T (p - t)
-  qy = -s * (px - tx) + c * (py - ty)
+  qx = c * px - s * py + tx  # R p + t
+  qy = s * px + c * py + ty
   return jnp.stack([qx - px, qy - py], axis=-1) / cell  # [B, X, Y, 2]
 
 

@@ -50,16 +50,24 @@ def _compact_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
   """The CPU network: compact stride-8 encoder, GroupNorm, the whole 48 x 64 BEV ahead."""
   return _r(
       m, norm="group",
-      encoder=_r(m.encoder, backbone="compact", base_width=32, output_stride=8),
+      # Four lifted rows per stride-8 feature row (2 px apart: a 1 m step moves the road by more
+      # than a lifted row); their context starts as the cell means of a fixed band-pass of the
+      # image under a zero-initialised head, so the correlation follows the motion at init
+      # (DESIGN.md, "Learning on CPU", fourth round; `experiments.matchability --model`).
+      encoder=_r(m.encoder, backbone="compact", base_width=32, output_stride=8, lift_rows=4,
+                 fine_highpass_sigma=3.0, zero_init_head=True),
       # 0.8 m bins = one BEV cell (coarser bins leave BEV rows empty); 48 rows = 38.4 m ahead.
       # Ground depth prior: road pixels start at their ground-plane depth, so the BEV holds the
       # road texture where it lies from step 0 and the flow loss has something to match.
       lss=_r(m.lss, depth_min_m=2.0, depth_max_m=40.4, depth_step_m=0.8, context_channels=32,
              crop_x0=64, crop_y0=32, crop_shape=(48, 64), depth_prior="ground"),
-      correlation=_r(m.correlation, bev_conv_channels=32),
+      # Centred, L2-normalised cells: a cosine correlation that does not peak at zero shift.
+      correlation=_r(m.correlation, bev_conv_channels=32, feature_norm="centre_l2"),
       decoder=_r(m.decoder, conv_channels=(64, 64, 128, 128), conv_strides=(1, 2, 2, 2),
                  input_batchnorm=False, mlp_width=256, head_width=64,
-                 identity_rotation_init=True),
+                 # Near the identity (first yaws within ~13 deg) with a head that still gets
+                 # gradient: at 1e-4 it learnt one turn direction only (DESIGN.md, fifth round).
+                 identity_rotation_init=True, rotation_kernel_scale=0.1),
   )
 
 
@@ -67,14 +75,20 @@ def _cpu_data(d: config_lib.DataConfig) -> config_lib.DataConfig:
   # The synthetic test drives reach 14.6 m/s: every 2nd frame keeps each eval step within the
   # 7 x 7 correlation range (+-2.4 m) and the 0-3 m training band (KITTI: 09:2, 10:3).
   # Forward pairs only (the test direction): the sign of the motion need not be learned.
+  # Half the pairs mirrored left-right: drives turn one way more often than the other (the
+  # default world's training drives turn left 3 x as often as right), and without it the
+  # network learnt the rarer direction's turns as straight (DESIGN.md, deviation 18).
   return _r(d, image_hw=(96, 320), synthetic_frames=0, rotation_min_deg=5.0,
-            eval_frame_step_overrides=("09:2", "10:2"), pair_direction="forward")
+            eval_frame_step_overrides=("09:2", "10:2"), pair_direction="forward",
+            mirror_prob=0.5)
 
 
 def _cpu_train(t: config_lib.TrainConfig, steps: int, eval_every: int) -> config_lib.TrainConfig:
+  # EMA of the weights for evaluation: held-out error jumped by up to 0.3 m between evaluations
+  # of the raw weights (docs/learning/README.md, fourth round).
   return _r(t, steps=steps, batch_size=8, learning_rate=1e-3, lr_decay=0.5, lr_decay_steps=3000,
             warmup_steps=100, grad_clip_norm=1.0, checkpoint_every=200, log_every=25,
-            eval_every=eval_every)
+            eval_every=eval_every, ema_decay=0.99)
 
 
 def get_config(name: str = DEFAULT) -> config_lib.Config:
