@@ -5,11 +5,14 @@ collectives over 127.0.0.1), each feeding its own half of every global batch thr
 Both runs execute the same per-device programs (under shard_map device k computes on row k of
 the batch in both); the only cross-device arithmetic is the all-reduce of gradients, metrics and
 BatchNorm moments, and gloo sums in another order than the in-process CPU collectives, so the
-results are not bitwise equal (seen: loss 3e-7 relative after 2 steps). The yardstick is the
+results are not bitwise equal (seen: loss 3e-7 relative after 2 steps on one machine, 6e-5 on
+another, where Adam's first ~lr sign(g) step amplifies the order noise). The yardstick is the
 reduction-order noise of the single-process run itself: the same run on row-permuted batches
-(same compiled program). Required: every logged metric within 3x that noise + 2e-6 relative,
-and the relative L2 distance of params, Adam moments and BatchNorm statistics within 3x that of
-the permuted run + 1e-6.
+(same compiled program), the largest deviation over three permutations (one alone under-states
+it: on an AMD EPYC host one order gave 1e-5 where two others gave 1.4e-4 and 2e-4 for the grad
+norm, and the two-process run 1.4e-4). Required: every logged metric within 3x that noise +
+2e-6 relative, and the relative L2 distance of params, Adam moments and BatchNorm statistics
+within 3x the largest of the permuted runs' + 1e-6.
 """
 
 from __future__ import annotations
@@ -80,26 +83,31 @@ def test_two_processes_equal_one_process(tmp_path):
                                          train_iter_factory=lib.batch_factory(cfg),
                                          progress=False)
   assert single["process_count"] == 1 and single["num_devices"] == 8
-  perm = np.array([3, 1, 7, 5, 0, 2, 6, 4])
+  perms = ([3, 1, 7, 5, 0, 2, 6, 4], [7, 6, 5, 4, 3, 2, 1, 0], [1, 0, 3, 2, 5, 4, 7, 6])
 
-  def permuted_factory(start_step):
-    for batch in lib.batch_factory(cfg)(start_step):
-      yield {k: v[perm] for k, v in batch.items()}
+  def permuted_factory(perm):
+    def factory(start_step):
+      for batch in lib.batch_factory(cfg)(start_step):
+        yield {k: v[np.array(perm)] for k, v in batch.items()}
+    return factory
 
-  twin = train_loop.train_and_evaluate(cfg, str(tmp_path / "permuted"),
-                                       train_iter_factory=permuted_factory, progress=False)
+  twins = [train_loop.train_and_evaluate(cfg, str(tmp_path / f"permuted{k}"),
+                                         train_iter_factory=permuted_factory(perm),
+                                         progress=False)
+           for k, perm in enumerate(perms)]
   multi = summaries[0]["final_metrics"]
   for name, value in single["final_metrics"].items():
     if name == "finite":
       continue
-    noise = abs(twin["final_metrics"][name] - value)
+    noise = max(abs(twin["final_metrics"][name] - value) for twin in twins)
     assert abs(multi[name] - value) <= 3 * noise + 2e-6 * abs(value), (
         f"metric {name}: 2 processes {multi[name]} vs 1 process {value} (noise {noise:.3g})")
 
   mesh = sharding.make_mesh(cfg.mesh)
   states = {}
-  for name, directory in (("multi", workdir), ("single", tmp_path / "single"),
-                          ("permuted", tmp_path / "permuted")):
+  runs = [("multi", workdir), ("single", tmp_path / "single")]
+  runs += [(f"permuted{k}", tmp_path / f"permuted{k}") for k in range(len(perms))]
+  for name, directory in runs:
     step, states[name] = lib.restore_final(str(directory), cfg, mesh)
     assert step == 2 and int(states[name].step) == 2
 
@@ -111,7 +119,8 @@ def test_two_processes_equal_one_process(tmp_path):
 
   for part in ("params", "opt_state", "batch_stats"):
     got = distance(getattr(states["multi"], part), getattr(states["single"], part))
-    noise = distance(getattr(states["permuted"], part), getattr(states["single"], part))
+    noise = max(distance(getattr(states[f"permuted{k}"], part), getattr(states["single"], part))
+                for k in range(len(perms)))
     print(f"{part}: 2 processes vs 1: relative L2 {got:.3g}; permuted twin {noise:.3g}")
     assert got <= 3 * noise + 1e-6, f"{part}: relative L2 {got:.3g} vs noise {noise:.3g}"
   # Only process 0 wrote the metrics.
