@@ -106,7 +106,8 @@ def pair_shift_errors(seq, lss_cfg, image_hw: tuple[int, int], stride: tuple[int
 
 def _rel_3dof(ego: np.ndarray, t: int, step: int) -> np.ndarray:
   """f32[1, 3] (x, y, yaw) of T_{t+step<-t} = inv(E_{t+step}) E_t (the targets' convention)."""
-  return poses.se3_to_3dof(np.linalg.inv(ego[t + step]) @ ego[t])[None].astype(np.float32)
+  rel = poses.relative_pose(ego[t], ego[t + step], rigid=False)
+  return poses.se3_to_3dof(rel)[None].astype(np.float32)
 
 
 def model_shift_errors(seq, cfg, frame_step: int, every: int, seed: int = 0) -> np.ndarray:

@@ -26,29 +26,22 @@ def test_flow_targets_match_reference_under_jit():
   np.testing.assert_allclose(np.asarray(got), want, atol=2e-5)
 
 
-def _planar_pose(x, y, yaw):
-  E = np.eye(4)
-  E[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-  E[:2, 3] = x, y
-  return E
-
-
 def test_flow_targets_physics():
   """From two ego poses, in the data's convention (rel_3dof = T_{t+1<-t} = inv(E_{t+1}) E_t):
   the world point under cell centre p of frame t, seen from frame t+1."""
   # Driving 1.6 m (2 cells) straight ahead: every static cell comes 2 cells closer.
-  forward = poses.se3_to_3dof(np.linalg.inv(_planar_pose(1.6, 0, 0)) @ np.eye(4))
+  forward = poses.se3_to_3dof(np.linalg.inv(poses.se3_from_3dof(1.6, 0.0, 0.0)) @ np.eye(4))
   np.testing.assert_allclose(forward, [-1.6, 0.0, 0.0], atol=1e-12)
   flow = np.asarray(losses.flow_targets(jnp.asarray(forward[None], jnp.float32), LSS))
   np.testing.assert_allclose(flow[..., 0], -2.0, atol=1e-5)
   np.testing.assert_allclose(flow[..., 1], 0.0, atol=1e-5)
   # Turning left on the spot: a point straight ahead moves to the right (negative y).
   lss = dataclasses.replace(LSS, crop_y0=63, crop_shape=(12, 2))  # y cells -0.8.. and 0..0.8 m
-  left = poses.se3_to_3dof(np.linalg.inv(_planar_pose(0, 0, 0.1)) @ np.eye(4))
+  left = poses.se3_to_3dof(np.linalg.inv(poses.se3_from_3dof(0.0, 0.0, 0.1)) @ np.eye(4))
   flow = np.asarray(losses.flow_targets(jnp.asarray(left[None], jnp.float32), lss))
   assert np.all(flow[0, 4:, :, 1] < 0)
   # Any planar motion: p -> inv(E_{t+1}) E_t p, with 4 x 4 matrices.
-  E0, E1 = _planar_pose(3.0, -2.0, 0.7), _planar_pose(4.1, -1.5, 0.78)
+  E0, E1 = poses.se3_from_3dof(3.0, -2.0, 0.7), poses.se3_from_3dof(4.1, -1.5, 0.78)
   rel = poses.se3_to_3dof(np.linalg.inv(E1) @ E0)
   flow = np.asarray(losses.flow_targets(jnp.asarray(rel[None], jnp.float32), LSS))[0]
   px, py = (np.asarray(a) for a in lss_lib.crop_cell_centres(LSS))
