@@ -295,6 +295,11 @@ class EvalConfig:
   baselines: bool = True
   # Scale drift segments: consecutive stretches of this much GT path (paper eq. 5; our choice).
   scale_segment_m: float = 10.0
+  # Test-time mirror averaging (not in the paper; DESIGN.md deviation 19): every pair is also
+  # predicted left-right flipped (images, K, cam_to_ego) and the two estimates are averaged, so
+  # the prediction is exactly mirror-equivariant. Used by evaluation, the periodic and learning
+  # evaluations and `experiments.predict`; twice the inference cost. False: the paper's.
+  mirror_average: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

@@ -125,6 +125,47 @@ def cossin_to_yaw(cossin: Any):
 
 
 # ---------------------------------------------------------------------------------------------
+# Left-right mirroring (the training augmentation `data.mirror_prob` and the evaluation's
+# `eval.mirror_average`; DESIGN.md deviations 18 and 19).
+
+# The world mirrored about the ego x-z plane: ego y -> -y; in camera axes x -> -x. Both have
+# det -1, so MIRROR_EGO @ cam_to_ego @ MIRROR_CAM is again a rigid transform.
+MIRROR_EGO = np.diag([1.0, -1.0, 1.0, 1.0])
+MIRROR_CAM = np.diag([-1.0, 1.0, 1.0, 1.0])
+MIRROR_EGO.setflags(write=False)
+MIRROR_CAM.setflags(write=False)
+# (x, y, yaw) of a motion in the mirrored world: M T M = (x, -y, -yaw).
+MIRROR_3DOF = np.array([1.0, -1.0, -1.0])
+MIRROR_3DOF.setflags(write=False)
+
+
+def mirror_rig(K: Any, cam_to_ego: Any, width: int) -> tuple[np.ndarray, np.ndarray]:
+  """(K', cam_to_ego') f64[..., 3, 3], f64[..., 4, 4] of the left-right flipped image.
+
+  Pixel u -> width - 1 - u (pixel centres) is exactly the image of the mirrored world through
+  K' = K with cx' = width - 1 - cx and the skew negated, and cam_to_ego' = M_e cam_to_ego M_c.
+  Host-side NumPy; the input pipeline's TF twin is `input_pipeline._mirror_example`.
+  """
+  K = np.array(K, np.float64)
+  K[..., 0, 1] = -K[..., 0, 1]
+  K[..., 0, 2] = width - 1.0 - K[..., 0, 2]
+  return K, MIRROR_EGO @ np.asarray(cam_to_ego, np.float64) @ MIRROR_CAM
+
+
+def mirror_average(xyyaw: Any, xyyaw_of_mirrored: Any):
+  """(xp) f[..., 3]: the mean of a motion estimate and the un-mirrored estimate of the mirrored
+  input, (x, y) averaged and yaw = the angle of the summed unit vectors.
+
+  The result is exactly mirror-equivariant: swapping the two views gives its mirror image.
+  """
+  xp, (a, b) = _xp_cast(xyyaw, xyyaw_of_mirrored)
+  x = 0.5 * (a[..., 0] + b[..., 0])
+  y = 0.5 * (a[..., 1] - b[..., 1])
+  yaw = xp.arctan2(xp.sin(a[..., 2]) - xp.sin(b[..., 2]), xp.cos(a[..., 2]) + xp.cos(b[..., 2]))
+  return xp.stack([x, y, yaw], -1)
+
+
+# ---------------------------------------------------------------------------------------------
 # SE(2) / 3-DoF <-> SE(3).
 
 

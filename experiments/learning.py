@@ -72,6 +72,10 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "no-mirror": ("data.mirror_prob=0",),
     "no-ema": ("train.ema_decay=0",),
     "rot-init-tiny": ("model.decoder.rotation_kernel_scale=0.0001",),
+    # The schedule and evaluation before the sixth round: 0.5 x per 3,000 steps, no averaging
+    # with the mirrored pairs.
+    "lr-0.5-per-3000": ("train.lr_decay=0.5", "train.lr_decay_steps=3000"),
+    "no-mirror-average": ("eval.mirror_average=false",),
     "log-bins": ("model.lss.depth_spacing=log", "model.lss.depth_log_bins=32",
                  "model.lss.depth_max_m=40"),
 }

@@ -372,15 +372,15 @@ def _mirror_example(tf, example: dict) -> dict:
   (x, y, yaw) -> (x, -y, -yaw). Left and right turns trade places (DESIGN.md, deviation 18).
   """
   width = tf.cast(tf.shape(example["images"])[2], tf.float32)
-  m_e = tf.constant(np.diag([1.0, -1.0, 1.0, 1.0]), tf.float32)
-  m_c = tf.constant(np.diag([-1.0, 1.0, 1.0, 1.0]), tf.float32)
+  m_e = tf.constant(poses.MIRROR_EGO, tf.float32)
+  m_c = tf.constant(poses.MIRROR_CAM, tf.float32)
   K = example["K"]
   K = tf.tensor_scatter_nd_update(K, [[0, 1], [0, 2]], [-K[0, 1], width - 1.0 - K[0, 2]])
   return dict(example,
               images=tf.reverse(example["images"], axis=[2]),
               K=K,
               cam_to_ego=m_e @ example["cam_to_ego"] @ m_c,
-              rel_3dof=example["rel_3dof"] * tf.constant([1.0, -1.0, -1.0]),
+              rel_3dof=example["rel_3dof"] * tf.constant(poses.MIRROR_3DOF, tf.float32),
               rel_6dof=m_e @ example["rel_6dof"] @ m_e)
 
 

@@ -43,13 +43,29 @@ def to_local(state: Any, mesh: Mesh) -> Any:
     return sharding_lib.put_replicated(host, mesh)
 
 
+def mirror_batch(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+  """Eval batch (images f32[B, 2, H, W, 3], K, cam_to_ego[, rel_3dof]) -> the same pairs
+  flipped left-right: images reversed along W, K and cam_to_ego by `poses.mirror_rig`, the
+  target (x, -y, -yaw)."""
+  images = np.asarray(batch["images"])
+  K, cam_to_ego = poses_lib.mirror_rig(batch["K"], batch["cam_to_ego"], images.shape[3])
+  out = dict(batch, images=images[:, :, :, ::-1], K=K.astype(np.asarray(batch["K"]).dtype),
+             cam_to_ego=cam_to_ego.astype(np.asarray(batch["cam_to_ego"]).dtype))
+  if "rel_3dof" in batch:
+    rel = np.asarray(batch["rel_3dof"])
+    out["rel_3dof"] = (rel * poses_lib.MIRROR_3DOF).astype(rel.dtype)
+  return out
+
+
 def make_predict_fn(cfg: config_lib.Config, state: Any) -> Callable[[dict[str, np.ndarray]],
                                                                      np.ndarray]:
-  """batch dict -> f[B, 3] (x, y, yaw) of T_{t+1<-t}, on this process's devices."""
+  """batch dict -> f[B, 3] (x, y, yaw) of T_{t+1<-t}, on this process's devices; with
+  `eval.mirror_average`, the mean with the un-mirrored estimate of the flipped pairs."""
   mesh = local_mesh()
   local_state = to_local(state, mesh)
   step = train_lib.make_eval_step(cfg, mesh)
   n_dev = mesh.size
+  mirror = cfg.eval.mirror_average
 
   def predict(batch: dict[str, np.ndarray]) -> np.ndarray:
     host = train_lib.select_batch(batch, train_lib.EVAL_KEYS)
@@ -57,11 +73,17 @@ def make_predict_fn(cfg: config_lib.Config, state: Any) -> Callable[[dict[str, n
     pad = (-n) % n_dev  # the eval batch must split over the local devices
     if pad:
       host = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for k, v in host.items()}
+    if mirror:  # the flipped pairs ride in the same call, after the originals
+      flipped = mirror_batch(host)
+      host = {k: np.concatenate([v, flipped[k]]) for k, v in host.items()}
     with jax.transfer_guard("allow"):
-      pose, _ = step(local_state, sharding_lib.host_to_global(host, mesh, n + pad))
+      pose, _ = step(local_state, sharding_lib.host_to_global(host, mesh, len(host["images"])))
       pose = jax.device_get(pose)
-    xy, cossin = pose["xy"][:n], pose["cossin"][:n]
-    return np.concatenate([xy, np.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
+    xy, cossin = np.asarray(pose["xy"], np.float64), np.asarray(pose["cossin"], np.float64)
+    xyyaw = np.concatenate([xy, np.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
+    if mirror:
+      return poses_lib.mirror_average(xyyaw[:n], xyyaw[n + pad:2 * n + pad])
+    return xyyaw[:n]
 
   return predict
 

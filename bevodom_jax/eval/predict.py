@@ -245,7 +245,9 @@ def rig_cam_to_ego(cfg: config_lib.Config, height_m: float | None,
 @dataclasses.dataclass
 class StreamPredictor:
   """Frame by frame: each frame is encoded once; `push(frame)` -> (x, y, yaw) of T_{t<-t-1}
-  (None for the first frame). Frames are f32[H, W, 3] normalised at `cfg.data.image_hw`."""
+  (None for the first frame). Frames are f32[H, W, 3] normalised at `cfg.data.image_hw`.
+  With `eval.mirror_average` the encode call takes the frame and its flip together (views
+  [original, mirrored]) and the pose is `poses.mirror_average` of the two pairs' estimates."""
 
   cfg: config_lib.Config
   variables: dict[str, Any]
@@ -259,6 +261,7 @@ class StreamPredictor:
     v_enc = bevodom.stage_variables(self.variables, "encode")
     v_bev = bevodom.stage_variables(self.variables, "to_bev")
     v_dec = bevodom.stage_variables(self.variables, "decode")
+    self._mirror = self.cfg.eval.mirror_average
 
     def encode(frame, K, c2e):
       depth, context = model.apply(v_enc, frame, K, c2e, train=False, method="encode")
@@ -266,22 +269,33 @@ class StreamPredictor:
                          method="to_bev")
 
     def decode(bev_a, occ_a, bev_b, occ_b):
-      corr, valid = model.apply({}, jnp.concatenate([bev_a, bev_b]),
-                                jnp.concatenate([occ_a, occ_b]), method="correlate")
+      # One pair per view: rows 2 v + t of the correlation's input (t = 0: previous frame).
+      pairs = lambda a, b: jnp.stack([a, b], 1).reshape(-1, *a.shape[1:])
+      corr, valid = model.apply({}, pairs(bev_a, bev_b), pairs(occ_a, occ_b),
+                                method="correlate")
       pose = model.apply(v_dec, corr, valid, train=False, method="decode")
       cossin = pose["cossin"].astype(jnp.float32)
-      return jnp.concatenate([pose["xy"].astype(jnp.float32)[0],
-                              jnp.arctan2(cossin[:, 1], cossin[:, 0])])
+      xyyaw = jnp.concatenate([pose["xy"].astype(jnp.float32),
+                               jnp.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
+      return poses_lib.mirror_average(xyyaw[0], xyyaw[1]) if self._mirror else xyyaw[0]
 
     self._encode, self._decode = jax.jit(encode), jax.jit(decode)
-    self._K = jnp.asarray(self.K, jnp.float32)[None]
-    self._c2e = jnp.asarray(self.cam_to_ego, jnp.float32)[None]
+    K, c2e = np.asarray(self.K, np.float64)[None], np.asarray(self.cam_to_ego, np.float64)[None]
+    if self._mirror:
+      K_m, c2e_m = poses_lib.mirror_rig(K, c2e, image_hw[1])
+      K, c2e = np.concatenate([K, K_m]), np.concatenate([c2e, c2e_m])
+    self._K = jnp.asarray(K, jnp.float32)
+    self._c2e = jnp.asarray(c2e, jnp.float32)
     self._prev = None
 
   def encode(self, frame: np.ndarray) -> tuple[jax.Array, jax.Array]:
-    """f32[H, W, 3] -> (bev, occupied) of the frame (the counted, once-per-frame call)."""
+    """f32[H, W, 3] -> (bev, occupied) of the frame, one row per view (the counted,
+    once-per-frame call)."""
     self.encode_calls += 1
-    return self._encode(jnp.asarray(frame)[None], self._K, self._c2e)
+    frames = np.asarray(frame)[None]
+    if self._mirror:
+      frames = np.concatenate([frames, frames[:, :, ::-1]])
+    return self._encode(jnp.asarray(frames), self._K, self._c2e)
 
   def push(self, frame: np.ndarray) -> np.ndarray | None:
     cur = self.encode(frame)
