@@ -80,7 +80,7 @@ def make_predict_fn(cfg: config_lib.Config, state: Any) -> Callable[[dict[str, n
       pose, _ = step(local_state, sharding_lib.host_to_global(host, mesh, len(host["images"])))
       pose = jax.device_get(pose)
     xy, cossin = np.asarray(pose["xy"], np.float64), np.asarray(pose["cossin"], np.float64)
-    xyyaw = np.concatenate([xy, np.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
+    xyyaw = np.concatenate([xy, poses_lib.cossin_to_yaw(cossin)[:, None]], axis=1)
     if mirror:
       return poses_lib.mirror_average(xyyaw[:n], xyyaw[n + pad:2 * n + pad])
     return xyyaw[:n]

@@ -274,9 +274,8 @@ class StreamPredictor:
       corr, valid = model.apply({}, pairs(bev_a, bev_b), pairs(occ_a, occ_b),
                                 method="correlate")
       pose = model.apply(v_dec, corr, valid, train=False, method="decode")
-      cossin = pose["cossin"].astype(jnp.float32)
       xyyaw = jnp.concatenate([pose["xy"].astype(jnp.float32),
-                               jnp.arctan2(cossin[:, 1], cossin[:, 0])[:, None]], axis=1)
+                               poses_lib.cossin_to_yaw(pose["cossin"])[:, None]], axis=1)
       return poses_lib.mirror_average(xyyaw[0], xyyaw[1]) if self._mirror else xyyaw[0]
 
     self._encode, self._decode = jax.jit(encode), jax.jit(decode)
