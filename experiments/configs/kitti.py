@@ -83,25 +83,22 @@ def _cpu_data(d: config_lib.DataConfig) -> config_lib.DataConfig:
             mirror_prob=0.5)
 
 
-def _cpu_train(t: config_lib.TrainConfig, steps: int, eval_every: int, *,
-               decay_to_end: bool = True) -> config_lib.TrainConfig:
+def _cpu_train(t: config_lib.TrainConfig, steps: int, eval_every: int) -> config_lib.TrainConfig:
   # EMA of the weights for evaluation: held-out error jumped by up to 0.3 m between evaluations
-  # of the raw weights (docs/learning/README.md, fourth round). `decay_to_end`: the rate decays
-  # to 0.1 x by the last step (the schedule follows the run's length); the default run's yaw
-  # error halved against the former 0.5 x per 3,000 steps (docs/learning/README.md, sixth
-  # round). `cpu-long` keeps the former schedule until it is re-measured with the new one.
-  decay = dict(lr_decay=0.1, lr_decay_steps=steps) if decay_to_end else dict(
-      lr_decay=0.5, lr_decay_steps=3000)
+  # of the raw weights (docs/learning/README.md, fourth round). The rate decays to 0.1 x by the
+  # last step (the schedule follows the run's length): the default run's yaw error halved
+  # against the former 0.5 x per 3,000 steps, and `cpu-long` went from RTE 5.6 / 6.1 % to
+  # 2.2 / 4.2 % (docs/learning/README.md, sixth and seventh rounds).
   return _r(t, steps=steps, batch_size=8, learning_rate=1e-3, warmup_steps=100,
             grad_clip_norm=1.0, checkpoint_every=200, log_every=25, eval_every=eval_every,
-            ema_decay=0.99, **decay)
+            ema_decay=0.99, lr_decay=0.1, lr_decay_steps=steps)
 
 
-def _cpu_eval(e: config_lib.EvalConfig, mirror_average: bool = True) -> config_lib.EvalConfig:
+def _cpu_eval(e: config_lib.EvalConfig) -> config_lib.EvalConfig:
   # Each pair also predicted mirrored and the two averaged: after 1,000 steps the network read
   # one turn direction at ~60 % of its angle and the other fully, on the original and on the
   # flipped images alike; the average is exactly mirror-equivariant (DESIGN.md, deviation 19).
-  return _r(e, mirror_average=mirror_average)
+  return _r(e, mirror_average=True)
 
 
 def get_config(name: str = DEFAULT) -> config_lib.Config:
@@ -124,8 +121,8 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
     return _r(base, name=name, data=_cpu_data(base.data), model=_compact_model(m),
               loss=_r(base.loss, flow_weight=1.0),
               train=_cpu_train(base.train, 1000 if name == "cpu" else 4800,
-                               400 if name == "cpu" else 1000, decay_to_end=name == "cpu"),
-              eval=_cpu_eval(base.eval, mirror_average=name == "cpu"))
+                               400 if name == "cpu" else 1000),
+              eval=_cpu_eval(base.eval))
   if name == "cpu-resnet":  # the paper's network family shrunk for the CPU (the former `cpu`)
     return _r(base, name=name, data=_cpu_data(base.data), model=_cpu_model(m),
               train=_cpu_train(base.train, 1000, 400), eval=_cpu_eval(base.eval))
