@@ -60,6 +60,11 @@ class DataConfig:
   # mirrored, (x, y, yaw) -> (x, -y, -yaw)): left and right turns equally often whatever the
   # drives' balance. 0 = the authors' setup (no augmentation); DESIGN.md deviation 18.
   mirror_prob: float = 0.0
+  # Frame sharing: > 1 draws the training pairs as chains of this many consecutive pairs, pair
+  # k + 1 starting at pair k's second frame (each step a fresh partner draw), one mirror flag per
+  # chain; the train step encodes each chain's L + 1 frames once instead of 2 L (DESIGN.md,
+  # deviation 20). Must divide the per-device batch. 1: independent pairs (the authors').
+  pair_chain_length: int = 1
   # Evaluation: consecutive pairs of the sequence subsampled every `eval_frame_step` frames;
   # per-sequence overrides as "09:2,10:3" (the authors' KITTI protocol).
   eval_frame_step: int = 2
@@ -231,6 +236,9 @@ class ModelConfig:
   # Normalisation layers of the encoder, the BEV conv and the decoder: "batch" (paper) or "group"
   # (GroupNorm, 8 groups; per example).
   norm: str = "batch"
+  # How some ops are lowered, the same function either way (`bevodom_jax.lowering`): "xla" (plain
+  # ops), "explicit" (forms written for XLA:CPU) or "auto" (the backend's fastest, measured).
+  lowering: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)

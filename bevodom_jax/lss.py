@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from bevodom_jax import geometry
+from bevodom_jax import lowering as lowering_lib
 
 SPLATS = ("matmul", "segment_sum", "scatter_add", "cumsum", "columns")
 
@@ -122,12 +123,17 @@ def crop_cell_centres(lss_cfg) -> tuple[jax.Array, jax.Array]:
 
 
 def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, int], stride: int | tuple[int, int],
-                 lss_cfg, halo: int = 0) -> jax.Array:
+                 lss_cfg, halo: int = 0, lowering: str = "xla") -> jax.Array:
   """Cell of every frustum point in the (halo-widened) crop window.
 
   Args:
     K: f32[B, 3, 3] intrinsics of the network input.
     cam_to_ego: f32[B, 4, 4].
+    lowering: `model.lowering` (`bevodom_jax.lowering`): "explicit" computes each feature
+      cell's ego ray once and every point as t + d R ray, elementwise (the "xla" form
+      transforms every frustum point by a 3-wide matmul, which XLA:CPU ran far below its GEMM
+      rate); the same points up to float rounding, so a point within rounding of a cell border
+      may land on the other side.
   Returns:
     i32[B, D, h, w]: ix_w * Y_w + iy_w for window cell (ix_w, iy_w) = full-grid cell minus
     (crop_x0 - halo, crop_y0 - halo); X_w * Y_w (the discarded segment) for points outside the full
@@ -139,8 +145,16 @@ def bev_cell_ids(K: jax.Array, cam_to_ego: jax.Array, *, image_hw: tuple[int, in
   if K.ndim != 3 or K.shape[1:] != (3, 3) or cam_to_ego.shape != (K.shape[0], 4, 4):
     raise ValueError(f"lss.bev_cell_ids: expected K f32[B, 3, 3] and cam_to_ego f32[B, 4, 4], got "
                      f"{K.shape} and {cam_to_ego.shape}")
-  rays = geometry.frustum(image_hw, stride, depth_bins(lss_cfg))  # [D, h, w, 3]
-  points = geometry.frustum_points_ego(rays, K, cam_to_ego)  # [B, D, h, w, 3]
+  if lowering_lib.resolve(lowering) == "explicit":
+    unit = geometry.frustum(image_hw, stride, jnp.ones((1,), jnp.float32))[0]  # [h, w, 3], d = 1
+    ray_cam = geometry.unproject(unit, K)  # [B, h, w, 3] camera point at z-depth 1
+    rot, trans = cam_to_ego[:, None, None, :3, :3], cam_to_ego[:, None, None, None, :3, 3]
+    ray = (rot[..., 0] * ray_cam[..., 0:1] + rot[..., 1] * ray_cam[..., 1:2]
+           + rot[..., 2] * ray_cam[..., 2:3])  # [B, h, w, 3] = R ray_cam, in ego axes
+    points = trans + depth_bins(lss_cfg)[None, :, None, None, None] * ray[:, None]  # [B,D,h,w,3]
+  else:
+    rays = geometry.frustum(image_hw, stride, depth_bins(lss_cfg))  # [D, h, w, 3]
+    points = geometry.frustum_points_ego(rays, K, cam_to_ego)  # [B, D, h, w, 3]
   ix, iy, in_grid = geometry.bev_cell_index(points, lss_cfg.grid_min_m, lss_cfg.cell_m,
                                             lss_cfg.grid_shape)
   local_x, local_y = ix - x0, iy - y0
@@ -333,13 +347,15 @@ def _splat_columns(depth_probs: jax.Array, context: jax.Array, ids: jax.Array,
 
 
 def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
-               image_hw: tuple[int, int], stride: int | tuple[int, int], lss_cfg, halo: int = 0) -> jax.Array:
+               image_hw: tuple[int, int], stride: int | tuple[int, int], lss_cfg, halo: int = 0,
+               lowering: str = "xla") -> jax.Array:
   """BEV of the crop: sum over frustum points in a cell of depth_probs[d] * context.
 
   Args:
     depth_probs: f32[B, h, w, D], h, w = ceil(image_hw / stride), D = lss_cfg.num_depth_bins.
     context: f32[B, h, w, C].
     K: f32[B, 3, 3]; cam_to_ego: f32[B, 4, 4].
+    lowering: `model.lowering` (`bevodom_jax.lowering`), for `bev_cell_ids`.
     image_hw, stride, lss_cfg, halo: static. The output covers full-grid cells
       [crop_x0 - halo, crop_x0 + X_c + halo) x [crop_y0 - halo, crop_y0 + Y_c + halo); window cells
       outside the full grid stay 0.
@@ -363,7 +379,7 @@ def lift_splat(depth_probs: jax.Array, context: jax.Array, K: jax.Array, cam_to_
   _, _, win_x, win_y = bev_window(lss_cfg, halo)
   num_cells = win_x * win_y
   ids = bev_cell_ids(K, cam_to_ego, image_hw=image_hw, stride=stride, lss_cfg=lss_cfg,
-                     halo=halo)  # [B, D, h, w]
+                     halo=halo, lowering=lowering)  # [B, D, h, w]
 
   if lss_cfg.splat == "matmul":
     bev = _splat_matmul(depth_probs, context, ids, num_cells)  # [B, cells, C]

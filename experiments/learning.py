@@ -78,6 +78,10 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "no-mirror-average": ("eval.mirror_average=false",),
     "log-bins": ("model.lss.depth_spacing=log", "model.lss.depth_log_bins=32",
                  "model.lss.depth_max_m=40"),
+    # Issue 13: the plain XLA ops (the same function, slower on CPU) and frame sharing.
+    "lowering-xla": ("model.lowering=xla",),
+    "chain-2": ("data.pair_chain_length=2",),
+    "chain-4": ("data.pair_chain_length=4",),
 }
 
 

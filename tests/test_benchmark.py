@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevodom_jax import correlation, lss
+from bevodom_jax import correlation, lowering, lss
 from bevodom_jax.bench import benchmark
 from experiments.configs import kitti as presets
 
@@ -103,7 +103,19 @@ def test_targets_from_rows():
              "defaults": {"lift_splat": {"configured": "matmul"},
                           "correlation": {"configured": "slice", "fastest_crop": "banded"}},
              "memory": {"config": "paper", "batch": 16, "backend": "cpu", "peak_bytes": 81e9}}
+  results["stages"] = [{"variant": "encoder", "lowering": "explicit", "fraction_of_gemm": 0.75},
+                       {"variant": "encoder", "lowering": "xla", "fraction_of_gemm": 0.5}]
+  results["train"] = [
+      {"name": "train_step B=8 devices=1 [explicit, chains of 4]", "batch": 8, "devices": 1,
+       "lowering": "explicit", "pairs_per_s": 30.0, "min_s": 0.25, "fraction_of_gemm": 0.3},
+      {"name": "train_step B=8 devices=1 [xla]", "batch": 8, "devices": 1, "baseline": True,
+       "lowering": "xla", "pairs_per_s": 12.0, "min_s": 0.6, "fraction_of_gemm": 0.2}]
   by_goal = {t["goal"]: t for t in benchmark.targets(results)}
+  assert by_goal[">= 0.7 (CPU)"]["value"] == 0.75 and by_goal[">= 0.7 (CPU)"]["met"]
+  assert "explicit" in by_goal[">= 0.35 (CPU)"]["name"] and not by_goal[">= 0.35 (CPU)"]["met"]
+  assert by_goal[">= 3"]["value"] == pytest.approx(2.5) and not by_goal[">= 3"]["met"]
+  assert by_goal[">= 3"]["value_of_minima"] == pytest.approx(2.4)
+  assert by_goal[">= 3"]["name"].startswith("train step pairs/s [explicit, chains of 4] / [xla]")
   assert by_goal["<= 0.1"]["value"] == pytest.approx(0.05) and by_goal["<= 0.1"]["met"]
   assert by_goal["<= 0.1"]["value_of_minima"] == pytest.approx(0.1)
   assert by_goal["<= 4"]["value"] == pytest.approx(2.0) and by_goal["<= 4"]["met"]
@@ -157,7 +169,16 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
     assert 0 < row["flops"] < row["flops_all_cond_branches"], row["name"]
   (infer,) = results["inference"]
   assert infer["pairs"] == 1 and infer["frames_per_s"] > 0
-  (train,) = results["train"]
+  # The preset's lowering ("auto" -> "explicit" on CPU) and the plain-XLA baseline, same batch.
+  # The preset's step, then the same step alternating with the plain-XLA baseline (smoke's
+  # batch 2: no frame-sharing row, chains of 4).
+  train, alternating, baseline = results["train"]
+  assert train["lowering"] == lowering.resolve("auto") != "xla" == baseline["lowering"]
+  assert baseline["baseline"] and baseline["pair_chain_length"] == 1
+  assert alternating["name"].endswith("(alternating)") and alternating["batch"] == 2
+  assert baseline["iterations"] >= 6 and alternating["iterations"] >= 6  # 3 turns of >= 2
+  assert baseline["finite"] and baseline["batch"] == 2 and baseline["pairs_per_s"] > 0
+  assert [r["lowering"] for r in results["stages"]] == [train["lowering"]] * 4 + ["xla"] * 4
   assert train["finite"] and train["batch"] == 2 and train["pairs_per_s"] > 0
   assert train["flops"] > results["stages"][0]["flops"]  # fwd + bwd of 2 pairs > 1 fwd stage
   assert results["memory"]["peak_bytes"] > results["memory"]["state_bytes"] > 0
@@ -166,6 +187,7 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   assert results["allocators"]["tcmalloc"]["pairs_per_s"] == pytest.approx(2 / 4.0)
   names = {t["name"] for t in results["targets"]}
   assert any("cumsum" in n for n in names) and any("peak memory" in n for n in names)
+  assert any("[explicit] / [xla]" in n for n in names)
   table = benchmark.format_table(kernel_rows)
   assert all(f"lift_splat[{s}] fwd+bwd" in table for s in lss.SPLATS)
   section = benchmark.markdown_section(results)
@@ -205,3 +227,16 @@ def test_cli_rejects_bad_flags():
     cli.parse_args(["--only", "nope"])
   with pytest.raises(RuntimeError, match="before JAX"):
     cli._set_device_count(2)  # JAX is already imported in this process
+
+
+def test_baseline_step_is_plain_xla_without_frame_sharing():
+  """The speed-up's baseline: `model.lowering=xla`, `data.pair_chain_length=1`; none when the
+  preset already is that."""
+  import dataclasses
+  cfg = presets.get_config("cpu")
+  chained = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, pair_chain_length=4))
+  base = benchmark.baseline_step_config(chained)
+  assert base.model.lowering == "xla" and base.data.pair_chain_length == 1
+  assert base.model.encoder == cfg.model.encoder and base.train == cfg.train
+  plain = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, lowering="xla"))
+  assert benchmark.baseline_step_config(plain) is None

@@ -394,3 +394,43 @@ def test_image_rows_out_of_range_is_named(dataset):
   with pytest.raises(ValueError, match="data.image_rows"):
     ip.train_dataset(dataset[1], dataclasses.replace(DATA, image_rows=(0.6, 0.4)),
                      global_batch=2, seed=0)
+
+
+def test_pair_chains_share_frames_are_valid_and_resume_exactly(dataset):
+  """`data.pair_chain_length` = 3: every group is whole chains of 3 pairs, pair k + 1 starting
+  at pair k's second frame, one mirror flag per chain, each pair a candidate of its shard; the
+  batches carry the chains (the shared frame's images equal) and resume exactly."""
+  _, out, _ = dataset
+  info = spec.read_manifest(out)
+  data = dataclasses.replace(DATA, pair_chain_length=3, mirror_prob=0.5, pair_direction="forward")
+  plan = ip.TrainPlan(info, data, seed=2)
+  by_file = {s.file: s for s in plan.shards}
+  starts = 0
+  for epoch in range(3):
+    for g in plan.epoch(epoch):
+      offsets = np.cumsum([0] + [by_file[x].num_frames for x in g.files])
+      chains = g.pairs.reshape(-1, 3, 2)
+      np.testing.assert_array_equal(chains[:, 1:, 0], chains[:, :-1, 1])
+      assert (g.mirror.reshape(-1, 3) == g.mirror.reshape(-1, 3)[:, :1]).all()
+      for (a, b), rot in zip(g.pairs, g.from_rot):
+        k = np.searchsorted(offsets, a, side="right") - 1
+        assert offsets[k] <= b < offsets[k + 1]  # same shard
+        s = by_file[g.files[k]]
+        assert (s.rot if rot else s.near)[a - offsets[k], b - offsets[k]]
+      starts += len(chains)
+  assert starts > 10
+  unchained = ip.TrainPlan(info, dataclasses.replace(data, pair_chain_length=1), seed=2)
+  assert 0.5 < plan.examples_per_epoch / unchained.examples_per_epoch <= 1.0
+  with pytest.raises(ValueError, match="data.pair_chain_length"):
+    ip.train_dataset(out, data, global_batch=4, seed=2)  # 3 does not divide 4
+  n = int(plan.examples_per_epoch / 6) + 3  # past the first epoch boundary
+  a = _batches(ip.train_dataset(out, data, global_batch=6, seed=2), n)
+  for b in a:
+    chains = b["images"].reshape(2, 3, 2, *HW, 3)
+    np.testing.assert_array_equal(chains[:, 1:, 0], chains[:, :-1, 1])
+    np.testing.assert_array_equal(b["frame_ids"].reshape(2, 3, 2)[:, 1:, 0],
+                                  b["frame_ids"].reshape(2, 3, 2)[:, :-1, 1])
+  resumed = _batches(ip.train_dataset(out, data, global_batch=6, seed=2, start_step=n - 4), 4)
+  for x, y in zip(a[n - 4:], resumed):
+    for key in x:
+      np.testing.assert_array_equal(x[key], y[key])

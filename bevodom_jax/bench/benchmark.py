@@ -37,6 +37,7 @@ import numpy as np
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import geometry, lss, models, poses
+from bevodom_jax import lowering as lowering_lib
 from bevodom_jax.eval import predict as predict_lib
 from bevodom_jax.reference import correlation as ref_corr
 from bevodom_jax.reference import lss as ref_lss
@@ -649,8 +650,15 @@ def bench_inference(model, variables, data_cfg, pairs: int, *, budget_s: float,
 
 
 def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 0) -> dict:
-  """A random training batch (the train keys), sharded on `mesh`'s data axis."""
+  """A random training batch (the train keys), sharded on `mesh`'s data axis; with
+  `data.pair_chain_length` L > 1 laid out as the pipeline's chains (pair k's frame t+1 is pair
+  k+1's frame t, one camera per chain)."""
   images, K, cam_to_ego = model_inputs(cfg.data, global_batch, seed=seed)
+  length = cfg.data.pair_chain_length
+  if length > 1:
+    for k in range(global_batch):
+      if k % length:
+        images[k, 0], K[k], cam_to_ego[k] = images[k - 1, 1], K[k - 1], cam_to_ego[k - 1]
   rng = np.random.default_rng(seed + 2)
   rel = np.stack([rng.uniform(0.0, 2.0, global_batch), rng.uniform(-0.3, 0.3, global_batch),
                   rng.uniform(-0.2, 0.2, global_batch)], -1).astype(np.float32)
@@ -658,9 +666,10 @@ def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 
   return sharding_lib.host_to_global(host, mesh, global_batch)
 
 
-def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float,
-                     form: str | None = None, taken_branch: bool = False) -> dict:
-  """One optimiser update per call (state donated and fed back); pairs/s = batch / median."""
+def _prepare_train_step(cfg: config_lib.Config, mesh, global_batch: int, *,
+                        form: str | None = None, taken_branch: bool = False):
+  """(call, row): `call()` runs one optimiser update (state donated and fed back) and returns
+  (state, metrics); `row` has everything but the timing."""
   sharding_lib.check_global_batch(global_batch, mesh)
   init_rng, dropout_rng = train_lib.init_rngs(cfg.train.seed)
   state = train_lib.create_train_state(cfg, mesh, init_rng)
@@ -674,22 +683,54 @@ def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_
     holder["state"], metrics = compiled(holder["state"], batch, rng)
     return holder["state"], metrics
 
-  with jax.transfer_guard("disallow"):
-    timing = time_calls(call, budget_s=budget_s)
-  _, metrics = call()
-  finite = bool(jax.device_get(metrics["finite"]))
-  row = {"name": f"train_step B={global_batch} devices={mesh.size}", "kernel": "train_step",
+  row = {"name": f"train_step B={global_batch} devices={mesh.size} [{_step_label(cfg)}]",
+         "kernel": "train_step", "lowering": lowering_lib.resolve(cfg.model.lowering),
+         "pair_chain_length": cfg.data.pair_chain_length,
          "batch": global_batch, "devices": mesh.size, "form": form or cfg.train.step_form,
          "lower_s": compiled.lower_s, "compile_s": compiled.compile_s, "flops": compiled.flops,
          "bytes_accessed": compiled.bytes_accessed,
          "must_bytes": 2 * nbytes(state) + nbytes(batch),
-         "peak_bytes": compiled.memory.get("peak_bytes"), "memory": compiled.memory,
-         "finite": finite}
+         "peak_bytes": compiled.memory.get("peak_bytes"), "memory": compiled.memory}
   if compiled.flops_all_cond_branches is not None:
     row["flops_all_cond_branches"] = compiled.flops_all_cond_branches
-  row.update(timing)
-  row["pairs_per_s"] = global_batch / row["median_s"]
+  return call, row
+
+
+def _finish_train_row(call, row: dict, times: Sequence[float]) -> dict:
+  _, metrics = call()
+  times_arr = np.asarray(times)
+  row = dict(row, finite=bool(jax.device_get(metrics["finite"])),
+             median_s=float(np.median(times_arr)), p90_s=float(np.percentile(times_arr, 90)),
+             min_s=float(times_arr.min()), iterations=len(times),
+             times_s=[round(t, 6) for t in times])
+  row["pairs_per_s"] = row["batch"] / row["median_s"]
   return row
+
+
+def bench_train_step(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float,
+                     form: str | None = None, taken_branch: bool = False) -> dict:
+  """One optimiser update per call (state donated and fed back); pairs/s = batch / median."""
+  call, row = _prepare_train_step(cfg, mesh, global_batch, form=form, taken_branch=taken_branch)
+  with jax.transfer_guard("disallow"):
+    timing = time_calls(call, budget_s=budget_s)
+  return _finish_train_row(call, row, timing["times_s"])
+
+
+def bench_train_steps_alternating(cfgs: Sequence[config_lib.Config], mesh, global_batch: int, *,
+                                  budget_s: float, rounds: int = 3,
+                                  taken_branch: bool = False) -> list[dict]:
+  """`bench_train_step` of each config, timed in `rounds` alternating turns of budget_s / rounds
+  each (A B C A B C ...), so that a change of the machine's load hits every row alike: the
+  ratios between the rows are what these are for."""
+  prepared = [_prepare_train_step(c, mesh, global_batch, taken_branch=taken_branch)
+              for c in cfgs]
+  times: list[list[float]] = [[] for _ in cfgs]
+  with jax.transfer_guard("disallow"):
+    for turn in range(rounds):
+      for (call, _), out in zip(prepared, times):
+        out += time_calls(call, budget_s=budget_s / rounds, min_iters=2,
+                          warmup=1 if turn == 0 else 0)["times_s"]
+  return [_finish_train_row(call, row, t) for (call, row), t in zip(prepared, times)]
 
 
 def train_step_memory(cfg: config_lib.Config, global_batch: int) -> dict:
@@ -915,11 +956,42 @@ def _stages(run: _Run) -> None:
   run.results["composition"] = composition
   for impl, res in composition.items():
     run.log(f"  stages with correlation[{impl}] == full model: {res['ok']}")
-  stage_rows = [run.place(row) for row in bench_stages(
-      chain, model_stages(cfg.model, cfg.data.image_hw), budget_s=run.opts.budget_s,
-      taken_branch=run.fast)]
+  stage_rows = []
+  for model_cfg in _with_baseline_lowering(cfg.model):
+    lowering = lowering_lib.resolve(model_cfg.lowering)
+    for row in bench_stages(chain, model_stages(model_cfg, cfg.data.image_hw),
+                            budget_s=run.opts.budget_s, taken_branch=run.fast):
+      stage_rows.append(run.place(dict(row, name=f"{row['name']} [{lowering}]",
+                                       lowering=lowering)))
   run.results["stages"] = stage_rows
   run.log(format_table(stage_rows))
+
+
+def _with_baseline_lowering(model_cfg: config_lib.ModelConfig) -> list[config_lib.ModelConfig]:
+  """`[model_cfg]`, and the same model with `lowering="xla"` (the plain ops) when `model_cfg`
+  resolves to another form; the variables are the same for both."""
+  if lowering_lib.resolve(model_cfg.lowering) == "xla":
+    return [model_cfg]
+  return [model_cfg, dataclasses.replace(model_cfg, lowering="xla")]
+
+
+# The chain length of the frame-sharing row the train section adds to a preset without it.
+SHARING_ROW_CHAIN = 4
+
+
+def baseline_step_config(cfg: config_lib.Config) -> config_lib.Config | None:
+  """The train step the speed-up is measured against (issue 13): the plain XLA ops and no frame
+  sharing (`model.lowering="xla"`, `data.pair_chain_length=1`); None when `cfg` is that."""
+  base = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, lowering="xla"),
+                             data=dataclasses.replace(cfg.data, pair_chain_length=1))
+  return None if _step_label(base) == _step_label(cfg) else base
+
+
+def _step_label(cfg: config_lib.Config) -> str:
+  """"<lowering>" or "<lowering>, chains of L" for the row names."""
+  label = lowering_lib.resolve(cfg.model.lowering)
+  chain = cfg.data.pair_chain_length
+  return label if chain == 1 else f"{label}, chains of {chain}"
 
 
 def _inference(run: _Run) -> None:
@@ -992,10 +1064,32 @@ def _train(run: _Run) -> None:
                                                  taken_branch=run.fast)))
     log(f"  {train_rows[-1]['pairs_per_s']:.2f} pairs/s, compile "
         f"{train_rows[-1]['compile_s']:.1f} s")
+  # At the largest batch, timed in alternation with the preset's step there: the step with the
+  # plain XLA ops and no frame sharing (the baseline of the speed-up) and, for a preset without
+  # it, the step with frame sharing.
+  batch = max(batches)
+  compared = [cfg]
+  baseline = baseline_step_config(cfg)
+  if baseline is not None:
+    compared.append(baseline)
+  if cfg.data.pair_chain_length == 1 and batch % SHARING_ROW_CHAIN == 0:
+    compared.append(dataclasses.replace(cfg, data=dataclasses.replace(
+        cfg.data, pair_chain_length=SHARING_ROW_CHAIN)))
+  if len(compared) > 1:
+    log(f"train step ({opts.config}, B = {batch}) alternating with "
+        f"{', '.join(f'[{_step_label(c)}]' for c in compared[1:])} ...")
+    rows = bench_train_steps_alternating(compared, one_device, batch, budget_s=2 * opts.budget_s,
+                                         taken_branch=run.fast)
+    for c, row in zip(compared[1:], rows[1:]):
+      row["baseline" if c is baseline else "option"] = True
+    train_rows += [run.place(dict(row, name=row["name"] + " (alternating)", alternating=True))
+                   for row in rows[:1]] + [run.place(row) for row in rows[1:]]
+    log("  " + ", ".join(f"{r['name']}: {r['pairs_per_s']:.2f} pairs/s" for r in rows))
   run.results["train"] = train_rows
   if "scaling" in opts.sections and opts.devices > 1:
     batch = max(batches)
-    device_rows = [r for r in train_rows if r["batch"] == batch]
+    device_rows = [r for r in train_rows if r["batch"] == batch and not r.get("baseline")
+                   and not r.get("option") and not r.get("alternating")]
     n = 2
     while n <= opts.devices:
       if batch % n == 0:
@@ -1137,16 +1231,34 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                   "value": ratio, "value_of_minima": mine["min_s"] / best["min_s"],
                   "goal": "<= 2", "met": ratio <= 2.0})
   cpu = results["machine"]["backend"] == "cpu"
-  for stage in results.get("stages", []):
-    if stage["variant"] == "encoder" and stage.get("fraction_of_gemm") is not None:
-      out.append({"name": f"image encoder forward ({results['config']}) FLOP/s / GEMM FLOP/s",
-                  "value": stage["fraction_of_gemm"], "goal": ">= 0.8 (CPU)",
-                  "met": stage["fraction_of_gemm"] >= 0.8 if cpu else None})
-  for row in results.get("train", [])[:1]:
+  # Goals of issue 13 (README "Benchmarks"): the preset's own lowering (the first row of each).
+  for stage in [r for r in results.get("stages", []) if r["variant"] == "encoder"][:1]:
+    if stage.get("fraction_of_gemm") is not None:
+      out.append({"name": f"image encoder forward ({results['config']}, lowering "
+                          f"{stage.get('lowering', 'xla')}) FLOP/s / GEMM FLOP/s",
+                  "value": stage["fraction_of_gemm"], "goal": ">= 0.7 (CPU)",
+                  "met": stage["fraction_of_gemm"] >= 0.7 if cpu else None})
+  train_rows = results.get("train", [])
+  own = [r for r in train_rows if not r.get("baseline") and not r.get("option")]
+  for row in sorted(own, key=lambda r: r["batch"])[-1:]:  # the preset's step at its batch
     if row.get("fraction_of_gemm") is not None:
-      out.append({"name": f"train step ({results['config']}, B = {row['batch']}) FLOP/s / GEMM "
-                          "FLOP/s", "value": row["fraction_of_gemm"], "goal": ">= 0.4 (CPU)",
-                  "met": row["fraction_of_gemm"] >= 0.4 if cpu else None})
+      out.append({"name": f"train step ({results['config']}, B = {row['batch']}, lowering "
+                          f"{row.get('lowering', 'xla')}) FLOP/s / GEMM FLOP/s",
+                  "value": row["fraction_of_gemm"], "goal": ">= 0.35 (CPU)",
+                  "met": row["fraction_of_gemm"] >= 0.35 if cpu else None})
+  for base in [r for r in train_rows if r.get("baseline")][:1]:
+    # The preset's own step at the baseline's batch, timed in alternation with it (the last
+    # such row before it).
+    mine = [r for r in train_rows[:train_rows.index(base)] if r["batch"] == base["batch"]
+            and r["devices"] == base["devices"]]
+    if mine:
+      row = mine[-1]
+      ratio = row["pairs_per_s"] / base["pairs_per_s"]
+      label = lambda r: r["name"][r["name"].index("["):r["name"].index("]") + 1]
+      out.append({"name": f"train step pairs/s {label(row)} / {label(base)} (B = {row['batch']}, "
+                          "alternating, same run)",
+                  "value": ratio, "value_of_minima": base["min_s"] / row["min_s"],
+                  "goal": ">= 3", "met": ratio >= 3.0})
   memory = results.get("memory")
   if memory and memory.get("peak_bytes"):
     out.append({"name": f"{memory['config']} train step B = {memory['batch']} peak memory (GB, "

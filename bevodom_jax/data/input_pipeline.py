@@ -155,6 +155,29 @@ def sample_partners(near: np.ndarray, rot: np.ndarray, rotation_prob: float, u_l
   return np.where(count > 0, j, -1), from_rot & (count > 0)
 
 
+def chain_walks(partner: np.ndarray, from_rot: np.ndarray, length: int,
+                u_order: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Chains of `length` consecutive pairs through one shard's partner draw (`data.pair_chain_
+  length`): frame a, partner(a), partner(partner(a)), ...
+
+  Every frame whose walk has `length` steps is a candidate start; in the order of `u_order`
+  (f64[n], the epoch's uniforms) one candidate in `length` is kept, so an epoch holds about one
+  pair per frame, as without chains. Returns (i64[m, length + 1] the frames of each chain,
+  bool[m, length] whether each step came from the rotation list, i64[m] the start frames).
+  """
+  n = len(partner)
+  frames = [np.arange(n)]
+  complete = np.ones(n, bool)
+  for _ in range(length):
+    step = np.where(complete, partner[frames[-1]], -1)
+    complete &= step >= 0
+    frames.append(np.where(complete, step, 0))
+  walk = np.stack(frames, 1)  # [n, length + 1]
+  starts = np.flatnonzero(complete)
+  starts = starts[np.argsort(u_order[starts], kind="stable")][::length]
+  return walk[starts], from_rot[walk[starts, :-1]], starts
+
+
 @dataclasses.dataclass(frozen=True)
 class _Shard:
   file: str
@@ -185,6 +208,9 @@ class TrainPlan:
     if not 0.0 <= data_cfg.mirror_prob <= 1.0:
       raise ValueError(f"data.mirror_prob: expected a probability in [0, 1], got "
                        f"{data_cfg.mirror_prob}")
+    if data_cfg.pair_chain_length < 1:
+      raise ValueError(f"data.pair_chain_length: expected >= 1, got "
+                       f"{data_cfg.pair_chain_length}")
     shards = [s for name in data_cfg.train_sequences for s in info.sequence(name).shards]
     mine = shards[process_index::process_count]
     if not mine:
@@ -207,6 +233,12 @@ class TrainPlan:
     self.max_shard_frames = max(s.num_frames for s in self.shards)
     self.group_shards = max(1, data_cfg.shuffle_buffer // self.max_shard_frames)
     self.group_frames = self.group_shards * self.max_shard_frames
+    if data_cfg.pair_chain_length > 1:  # chain epochs differ in length; this is epoch 0's
+      self.examples_per_epoch = sum(len(g.pairs) for g in self.epoch(0))
+      if self.examples_per_epoch == 0:
+        raise ValueError(f"no training chains: no frame of {data_cfg.train_sequences} starts "
+                         f"{data_cfg.pair_chain_length} consecutive pairs in its shard "
+                         "(data.pair_chain_length)")
 
   @property
   def files(self) -> list[str]:
@@ -221,25 +253,38 @@ class TrainPlan:
       members = [self.shards[k] for k in order[g0:g0 + self.group_shards]]
       pairs, from_rot, mirror, keys = [], [], [], []
       offset = 0
+      chain = self.data_cfg.pair_chain_length
       for s in members:
         u = [hash_uniform(self.seed, epoch, purpose, s.seq_id, s.frame_index)
              for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER, _PURPOSE_MIRROR)]
         j, rot = sample_partners(s.near, s.rot, self.data_cfg.rotation_prob, u[0], u[1])
-        i = np.flatnonzero(j >= 0)
-        pairs.append(np.stack([i + offset, j[i] + offset], 1))
-        from_rot.append(rot[i])
-        mirror.append(u[3][i] < self.data_cfg.mirror_prob)
-        keys.append(u[2][i])
+        if chain == 1:
+          i = np.flatnonzero(j >= 0)
+          pairs.append(np.stack([i + offset, j[i] + offset], 1)[:, None])  # [P, 1, 2]
+          from_rot.append(rot[i][:, None])
+          mirror.append(u[3][i] < self.data_cfg.mirror_prob)
+          keys.append(u[2][i])
+        else:
+          walk, rot_steps, start = chain_walks(j, rot, chain, u[2])
+          pairs.append(np.stack([walk[:, :-1], walk[:, 1:]], -1) + offset)  # [P, L, 2]
+          from_rot.append(rot_steps)
+          mirror.append(u[3][start] < self.data_cfg.mirror_prob)  # one flag per chain
+          keys.append(u[2][start])
         offset += s.num_frames
-      perm = np.argsort(np.concatenate(keys), kind="stable")
-      groups.append(_Group(tuple(s.file for s in members),
-                           np.concatenate(pairs).astype(np.int32)[perm],
-                           np.concatenate(from_rot)[perm], np.concatenate(mirror)[perm]))
+      perm = np.argsort(np.concatenate(keys), kind="stable")  # chains stay whole
+      groups.append(_Group(
+          tuple(s.file for s in members),
+          np.concatenate(pairs).astype(np.int32)[perm].reshape(-1, 2),
+          np.concatenate(from_rot)[perm].reshape(-1),
+          np.repeat(np.concatenate(mirror)[perm], chain)))
     return groups
 
   def stream(self, start_example: int = 0) -> Iterator[_Group]:
     """Groups from global example `start_example` on (the first group cut to start there)."""
-    epoch, skip = divmod(int(start_example), self.examples_per_epoch)
+    if self.data_cfg.pair_chain_length == 1:  # every epoch has examples_per_epoch pairs
+      epoch, skip = divmod(int(start_example), self.examples_per_epoch)
+    else:  # chain epochs differ in length: counted from epoch 0 below
+      epoch, skip = 0, int(start_example)
     while True:
       for g in self.epoch(epoch):
         if skip >= len(g.pairs):
@@ -441,6 +486,10 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
   batch = global_batch // process_count
   if batch < 1:
     raise ValueError(f"global_batch {global_batch} < process_count {process_count}")
+  if batch % data_cfg.pair_chain_length:
+    raise ValueError(f"data.pair_chain_length {data_cfg.pair_chain_length} must divide the "
+                     f"per-host batch {batch} (train.batch_size {global_batch} / "
+                     f"{process_count} hosts)")
   info = spec.read_manifest(tfrecord_root)
   plan = TrainPlan(info, data_cfg, seed=seed, process_index=process_index,
                    process_count=process_count)

@@ -24,10 +24,12 @@ from typing import Any, Mapping
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import geometry
+from bevodom_jax import lowering as lowering_lib
 from bevodom_jax import lss
 from bevodom_jax.models.compact import OUTPUT_STRIDE as COMPACT_STRIDE
 from bevodom_jax.models.compact import CompactEncoder
@@ -75,10 +77,10 @@ def stage_variables(variables: Mapping[str, Any], stage: str) -> dict[str, Any]:
 
 
 def conv_bev(bev: jax.Array, channels: int, norm: str, train: bool, *, dtype: Any,
-             bn_axis_name: str | None) -> jax.Array:
+             bn_axis_name: str | None, lowering: str = "xla") -> jax.Array:
   """One 3x3 conv (zero padding) + norm on each BEV map `[2B, X', Y', C] -> [2B, X', Y', F]`;
   no activation, so the maps keep both signs for the dot product."""
-  x = conv(channels, 3, dtype=dtype, name="bev_conv")(bev)
+  x = conv(channels, 3, dtype=dtype, lowering=lowering, name="bev_conv")(bev)
   return norm_layer(norm, train, dtype=dtype, axis_name=bn_axis_name, name="bev_norm")(x)
 
 
@@ -110,6 +112,34 @@ def correlate_pairs(corr_cfg: config_lib.CorrelationConfig, bev: jax.Array,
     occupied = occupied.reshape(-1, 2, *occupied.shape[1:])
     corr_valid = correlate(occupied[:, 0], occupied[:, 1], r, impl=impl)  # 1: both cells pooled
   return corr, corr_valid
+
+
+def chain_frames(images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, chain_length: int):
+  """The frames to encode for pairs `images [B, 2, H, W, 3]`.
+
+  chain_length 1: all 2B frames (row 2b + t), and None. chain_length L > 1: the batch is B / L
+  chains of L pairs in which pair k's frame t+1 is pair k+1's frame t (`data.pair_chain_length`;
+  the input pipeline builds them so), so only L + 1 frames per chain are encoded: returns those
+  frames [B / L (L + 1), H, W, 3] (chain c's frames at rows c (L + 1) + 0..L) with their K and
+  cam_to_ego, and i32[2B]: the row of each pair's frame t in them (row 2b + t). The result is
+  the same as encoding every frame wherever each image's encoding depends on that image alone
+  (GroupNorm; BatchNorm would see the statistics of the shared frames).
+  """
+  batch, _, height, width, _ = images.shape
+  if chain_length == 1:
+    return (images.reshape(batch * 2, height, width, 3), jnp.repeat(K, 2, axis=0),
+            jnp.repeat(cam_to_ego, 2, axis=0), None)
+  chains = batch // chain_length
+  pairs = images.reshape(chains, chain_length, 2, height, width, 3)
+  frames = jnp.concatenate([pairs[:, :1, 0], pairs[:, :, 1]], axis=1)  # [C, L + 1, H, W, 3]
+  # Frame 0 of a chain takes its first pair's camera, frame k >= 1 the camera of pair k - 1.
+  take = lambda x: jnp.concatenate([x.reshape(chains, chain_length, *x.shape[1:])[:, :1],
+                                    x.reshape(chains, chain_length, *x.shape[1:])], axis=1)
+  index = np.arange(chain_length)
+  pair_frames = np.stack([index, index + 1], -1)[None] + (chain_length + 1) * np.arange(
+      chains)[:, None, None]  # [C, L, 2]
+  return (frames.reshape(-1, height, width, 3), take(K).reshape(-1, 3, 3),
+          take(cam_to_ego).reshape(-1, 4, 4), jnp.asarray(pair_frames.reshape(-1), jnp.int32))
 
 
 class ImageEncoder(nn.Module):
@@ -154,7 +184,8 @@ class ImageEncoder(nn.Module):
       encoder = CompactEncoder(enc.base_width, cfg.lss.num_depth_bins, cfg.lss.context_channels,
                                cfg.norm, enc.compact_stem, lift_rows=enc.lift_rows,
                                fine_highpass_sigma=enc.fine_highpass_sigma,
-                               zero_init_head=enc.zero_init_head, dtype=dtype,
+                               zero_init_head=enc.zero_init_head,
+                               lowering=lowering_lib.resolve(cfg.lowering), dtype=dtype,
                                bn_axis_name=bn_axis, name="encoder")
       depth_logits, context = encoder(frames.astype(dtype), train=train)
     else:
@@ -207,13 +238,15 @@ class BEVEncoder(nn.Module):
     halo = corr_cfg.max_shift if corr_cfg.halo else 0
     bev = lss.lift_splat(depth_probs, context, K.astype(jnp.float32),
                          cam_to_ego.astype(jnp.float32), image_hw=tuple(image_hw),
-                         stride=cfg.encoder.lift_stride, lss_cfg=cfg.lss, halo=halo)
+                         stride=cfg.encoder.lift_stride, lss_cfg=cfg.lss, halo=halo,
+                         lowering=lowering_lib.resolve(cfg.lowering))
     # Cells that pooled any frustum point (before any BEV conv), for the flow loss's mask.
     occupied = jax.lax.stop_gradient(
         (jnp.sum(jnp.abs(bev.astype(jnp.float32)), -1, keepdims=True) > 0).astype(jnp.float32))
     if corr_cfg.bev_conv_channels:
       bev = conv_bev(bev.astype(dtype), corr_cfg.bev_conv_channels, cfg.norm, train,
-                     dtype=dtype, bn_axis_name=self.bn_axis_name)
+                     dtype=dtype, bn_axis_name=self.bn_axis_name,
+                     lowering=lowering_lib.resolve(cfg.lowering))
     if corr_cfg.feature_norm in ("centre", "centre_l2"):
       # Zero-mean over the occupied cells and exactly 0 where no frustum point landed: the
       # frustum's footprint is the same in both frames (it moves with the camera), so with
@@ -235,8 +268,9 @@ class BEVEncoder(nn.Module):
 class BEVOdom(nn.Module):
   """The full model; `cfg` is the (hashable) `ModelConfig`.
 
-  `__call__(images f32[B, 2, H, W, 3], K f32[B, 3, 3], cam_to_ego f32[B, 4, 4], *, train)
-  -> (pose, aux)`; the same K / cam_to_ego serve both frames of a pair.
+  `__call__(images f32[B, 2, H, W, 3], K f32[B, 3, 3], cam_to_ego f32[B, 4, 4], *, train,
+  chain_length=1) -> (pose, aux)`; the same K / cam_to_ego serve both frames of a pair;
+  `chain_length` > 1: the pairs are chains sharing frames, each encoded once (`chain_frames`).
   pose: {"xy": f32[B, 2] metres, "cossin": f32[B, 2] unit}, T_{t+1<-t}.
   aux: "depth_probs" f32[B, 2, h, w, D], "context" f32[B, 2, h, w, C],
        "bev" f32[B, 2, X + 2 halo, Y + 2 halo, C] (crop + halo, after the optional BEV conv and
@@ -278,7 +312,8 @@ class BEVOdom(nn.Module):
                                identity_rotation_init=dec.identity_rotation_init,
                                rotation_kernel_scale=dec.rotation_kernel_scale,
                                input_softmax_temperature=dec.input_softmax_temperature,
-                               pooled_temperature=dec.pooled_temperature)
+                               pooled_temperature=dec.pooled_temperature,
+                               lowering=lowering_lib.resolve(self.cfg.lowering))
 
   def encode(self, frames: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
              train: bool) -> tuple[jax.Array, jax.Array]:
@@ -311,20 +346,25 @@ class BEVOdom(nn.Module):
     return self.decoder(corr, corr_valid, train=train)
 
   def __call__(self, images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
-               train: bool) -> tuple[dict, dict]:
+               train: bool, chain_length: int = 1) -> tuple[dict, dict]:
     if images.ndim != 5 or images.shape[1] != 2 or images.shape[-1] != 3:
       raise ValueError(f"BEVOdom: expected images f32[B, 2, H, W, 3], got {images.shape}")
     batch, _, height, width, _ = images.shape
     if K.shape != (batch, 3, 3) or cam_to_ego.shape != (batch, 4, 4):
       raise ValueError(f"BEVOdom: expected K [{batch}, 3, 3] and cam_to_ego [{batch}, 4, 4], "
                        f"got {K.shape} and {cam_to_ego.shape}")
-    frames = images.reshape(batch * 2, height, width, 3)  # [2B, H, W, 3], row 2b + t
-    K2 = jnp.repeat(K.astype(jnp.float32), 2, axis=0)  # [2B, 3, 3]
-    cam_to_ego2 = jnp.repeat(cam_to_ego.astype(jnp.float32), 2, axis=0)  # [2B, 4, 4]
+    if chain_length < 1 or batch % chain_length:
+      raise ValueError(f"BEVOdom: chain_length (data.pair_chain_length) must divide the "
+                       f"(per-device) batch {batch}, got {chain_length}")
+    K, cam_to_ego = K.astype(jnp.float32), cam_to_ego.astype(jnp.float32)
+    frames, K2, cam_to_ego2, pair_frames = chain_frames(images, K, cam_to_ego, chain_length)
 
     depth_probs, context = self.encode(frames, K2, cam_to_ego2, train=train)
     bev, occupied = self.to_bev(depth_probs, context, K2, cam_to_ego2, image_hw=(height, width),
                                 train=train)
+    if pair_frames is not None:  # each pair's two maps, row 2b + t as without sharing
+      depth_probs, context, bev, occupied = (
+          jnp.take(x, pair_frames, axis=0) for x in (depth_probs, context, bev, occupied))
     corr, corr_valid = self.correlate(bev, occupied)
     pose = self.decode(corr, corr_valid, train=train)
     aux = {

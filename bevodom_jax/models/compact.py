@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bevodom_jax import lowering as lowering_lib
 from bevodom_jax.models.resnet import BasicBlock, conv, norm_layer
 
 OUTPUT_STRIDE = 8
@@ -33,7 +34,7 @@ STEMS = ("patch4", "conv5")
 
 
 def _blur_matrix(n: int, sigma: float) -> np.ndarray:
-  """f32[n, n]: 1-D Gaussian blur (radius round(3 sigma), edges replicated) as a matrix."""
+  """f64[n, n]: 1-D Gaussian blur (radius round(3 sigma), edges replicated) as a matrix."""
   radius = max(1, int(round(3 * sigma)))
   offsets = np.arange(-radius, radius + 1)
   taps = np.exp(-0.5 * (offsets / sigma) ** 2)
@@ -41,7 +42,16 @@ def _blur_matrix(n: int, sigma: float) -> np.ndarray:
   m = np.zeros((n, n), np.float64)
   for i in range(n):
     np.add.at(m[i], np.clip(i + offsets, 0, n - 1), taps)
-  return m.astype(np.float32)
+  return m
+
+
+def _cell_mean_matrix(n: int, cell: int) -> np.ndarray:
+  """f64[ceil(n / cell), n]: row i averages pixels [cell i, cell i + cell); pixels past the end
+  count as zeros (the zero padding of `patchify`)."""
+  m = np.zeros((-(-n // cell), n), np.float64)
+  for i in range(m.shape[0]):
+    m[i, cell * i: min(n, cell * i + cell)] = 1.0 / cell
+  return m
 
 
 def highpass(images: jax.Array, sigma: float) -> jax.Array:
@@ -55,6 +65,30 @@ def highpass(images: jax.Array, sigma: float) -> jax.Array:
   blurred = jnp.einsum("ih,bhwc->biwc", rows, images)
   blurred = jnp.einsum("jw,biwc->bijc", cols, blurred)
   return images - blurred
+
+
+def highpass_cell_means(images: jax.Array, sigma: float, cell: tuple[int, int],
+                        lowering: str = "xla") -> jax.Array:
+  """Mean over each p x q cell (zero padded at the bottom / right) of `highpass(images)`:
+  `[B, H, W, C] -> [B, ceil(H / p), ceil(W / q), C]`.
+
+  `lowering` "explicit" (`bevodom_jax.lowering`): the map is linear in the image, M_r X M_c^T -
+  (M_r R) X (M_c C)^T with the cell means M and the blurs R, C folded into constant matrices,
+  applied as two GEMMs, the columns first (W shrinks by q): no full-size blurred image.
+  """
+  ph, pw = cell
+  batch, height, width, chans = images.shape
+  out_h, out_w = -(-height // ph), -(-width // pw)
+  if lowering_lib.resolve(lowering) != "explicit":
+    return patchify(highpass(images, sigma), cell).reshape(batch, out_h, out_w, ph * pw,
+                                                           chans).mean(-2)
+  mean_r, mean_c = _cell_mean_matrix(height, ph), _cell_mean_matrix(width, pw)
+  cols = np.concatenate([mean_c, mean_c @ _blur_matrix(width, sigma)], 0)  # [2 w', W]
+  rows = np.stack([mean_r, mean_r @ _blur_matrix(height, sigma)], 0)  # [2, h', H]
+  x = jnp.moveaxis(images, -1, 1).reshape(-1, width)  # [B C H, W]
+  x = jnp.dot(x, jnp.asarray(cols.T, images.dtype)).reshape(batch, chans, height, 2, out_w)
+  x = jnp.einsum("tih,bchtj->btcij", jnp.asarray(rows, images.dtype), x)  # [B, 2, C, h', w']
+  return jnp.moveaxis(x[:, 0] - x[:, 1], 1, -1)  # [B, h', w', C]
 
 
 def patchify(images: jax.Array, patch: int | tuple[int, int]) -> jax.Array:
@@ -81,6 +115,7 @@ class CompactEncoder(nn.Module):
   lift_rows: int = 1  # sub-rows per output row (depth to space): rows at stride 8 / lift_rows
   fine_highpass_sigma: float = 0.0  # > 0: the fine embedding reads cell means of `highpass`
   zero_init_head: bool = False  # the 1x1 head starts at 0: depth = the prior, context = fine
+  lowering: str = "xla"  # `model.lowering` (`bevodom_jax.lowering`)
   dtype: Any = jnp.float32
   bn_axis_name: str | None = None
 
@@ -90,14 +125,16 @@ class CompactEncoder(nn.Module):
       raise ValueError(f"CompactEncoder: expected images f32[B, H, W, 3], got {images.shape}")
     if self.stem not in STEMS:
       raise ValueError(f"model.encoder.stem: expected one of {STEMS}, got {self.stem!r}")
-    block = dict(dtype=self.dtype, bn_axis_name=self.bn_axis_name, norm=self.norm)
+    block = dict(dtype=self.dtype, bn_axis_name=self.bn_axis_name, norm=self.norm,
+                 lowering=self.lowering)
     stem_norm = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
                            name="stem_norm")
     if self.stem == "patch4":
       x = nn.Dense(self.width, dtype=self.dtype, name="stem_patch")(patchify(images, 4))
       x = nn.relu(stem_norm(x))
     else:
-      x = conv(self.width, 5, 2, dtype=self.dtype, name="stem_conv")(images)
+      x = conv(self.width, 5, 2, dtype=self.dtype, lowering=self.lowering,
+               name="stem_conv")(images)
       x = nn.max_pool(nn.relu(stem_norm(x)), (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
     x = BasicBlock(self.width, **block, name="block1")(x, train=train)
     x = BasicBlock(2 * self.width, 2, **block, name="block2")(x, train=train)
@@ -105,6 +142,7 @@ class CompactEncoder(nn.Module):
     channels = self.depth_bins + self.context_channels
     head_init = nn.initializers.zeros if self.zero_init_head else nn.initializers.lecun_normal()
     out = nn.Conv(self.lift_rows * channels, (1, 1), dtype=self.dtype, kernel_init=head_init,
+                  conv_general_dilated=lowering_lib.conv_general_dilated(self.lowering),
                   name="head")(x)
     if self.lift_rows > 1:  # [B, h, w, k C'] -> [B, h k, w, C']: sub-row s of row i is row k i + s
       batch, h, w, _ = out.shape
@@ -121,10 +159,8 @@ class CompactEncoder(nn.Module):
         # cell scale the texture of the road is the same in both frames wherever it lands
         # (pixel-level detail is not: it shifts within the cell), so the BEV maps correlate at
         # the true shift from step 0 (DESIGN.md "Learning on CPU", fourth round).
-        hp = highpass(jax.lax.stop_gradient(images), self.fine_highpass_sigma)
-        batch, height, width, chans = hp.shape
-        fine = patchify(hp, cell).reshape(batch, -(-height // cell[0]), -(-width // cell[1]),
-                                           cell[0] * cell[1], chans).mean(-2)
+        fine = highpass_cell_means(jax.lax.stop_gradient(images), self.fine_highpass_sigma,
+                                   cell, self.lowering)
       else:
         fine = patchify(images, cell)
       context = context + nn.Dense(self.context_channels, dtype=self.dtype, name="fine_patch")(fine)

@@ -11,12 +11,14 @@ The output is T_{t+1<-t} (the GT convention): R = [[c, -s], [s, c]], t = (x, y).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from bevodom_jax import lowering as lowering_lib
 from bevodom_jax.models.resnet import norm_layer
 
 # torch F.normalize eps.
@@ -79,6 +81,7 @@ class PoseDecoder(nn.Module):
   rotation_kernel_scale: float = 1e-4
   input_softmax_temperature: float = 0.0
   pooled_temperature: float = 0.0
+  lowering: str = "xla"  # `model.lowering` (`bevodom_jax.lowering`)
 
   @nn.compact
   def __call__(self, corr: jax.Array, corr_valid: jax.Array | None = None, *,
@@ -100,9 +103,15 @@ class PoseDecoder(nn.Module):
       x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
                        dtype=self.dtype, axis_name=self.bn_axis_name, name="input_bn")(x)
     for index, (features, stride) in enumerate(zip(self.conv_channels, self.conv_strides)):
-      x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")  # replicate padding
-      x = nn.Conv(features, (3, 3), strides=(stride, stride), padding="VALID",
-                  use_bias=not self.use_batchnorm, dtype=self.dtype, name=f"conv{index}")(x)
+      conv = functools.partial(nn.Conv, features, (3, 3), strides=(stride, stride),
+                               use_bias=not self.use_batchnorm, dtype=self.dtype,
+                               name=f"conv{index}")
+      if (stride == 1 and min(x.shape[1:3]) >= 3
+          and lowering_lib.resolve(self.lowering) == "explicit"):  # replicate padding, in-conv
+        x = conv(padding=((1, 1), (1, 1)),
+                 conv_general_dilated=lowering_lib.conv_replicate_padded)(x)
+      else:
+        x = conv(padding="VALID")(lowering_lib.edge_pad_1(x, self.lowering))  # replicate pad
       if self.use_batchnorm:
         x = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
                        name=f"bn{index}")(x)

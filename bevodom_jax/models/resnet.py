@@ -22,6 +22,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from bevodom_jax import lowering as lowering_lib
+
 # torchvision `kaiming_normal_(mode="fan_out", nonlinearity="relu")`.
 he_normal_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
@@ -37,12 +39,14 @@ STAGE_BLOCKS = {
 
 def conv(features: int, kernel: int, stride: int = 1, *, dilation: int = 1, use_bias: bool = False,
          dtype: Any = jnp.float32, name: str | None = None,
-         kernel_init=he_normal_fan_out) -> nn.Conv:
-  """Torch-style conv: symmetric padding `dilation * (kernel // 2)`."""
+         kernel_init=he_normal_fan_out, lowering: str = "xla") -> nn.Conv:
+  """Torch-style conv: symmetric padding `dilation * (kernel // 2)`; `lowering` as
+  `model.lowering` (`bevodom_jax.lowering`)."""
   pad = dilation * (kernel // 2)
   return nn.Conv(features, (kernel, kernel), strides=(stride, stride),
                  padding=((pad, pad), (pad, pad)), kernel_dilation=(dilation, dilation),
-                 use_bias=use_bias, dtype=dtype, kernel_init=kernel_init, name=name)
+                 use_bias=use_bias, dtype=dtype, kernel_init=kernel_init, name=name,
+                 conv_general_dilated=lowering_lib.conv_general_dilated(lowering))
 
 
 def batch_norm(train: bool, *, dtype: Any, name: str | None = None, momentum: float = BN_MOMENTUM,
@@ -82,17 +86,19 @@ class BasicBlock(nn.Module):
   dtype: Any = jnp.float32
   bn_axis_name: str | None = None
   norm: str = "batch"
+  lowering: str = "xla"
 
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
     bn = functools.partial(norm_layer, self.norm, train, dtype=self.dtype,
                            axis_name=self.bn_axis_name)
-    y = conv(self.features, 3, self.stride, dtype=self.dtype, name="conv1")(x)
+    cv = functools.partial(conv, dtype=self.dtype, lowering=self.lowering)
+    y = cv(self.features, 3, self.stride, name="conv1")(x)
     y = nn.relu(bn(name="bn1")(y))
-    y = conv(self.features, 3, dtype=self.dtype, name="conv2")(y)
+    y = cv(self.features, 3, name="conv2")(y)
     y = bn(name="bn2")(y)
     if self.stride != 1 or x.shape[-1] != self.features:
-      x = conv(self.features, 1, self.stride, dtype=self.dtype, name="downsample_conv")(x)
+      x = cv(self.features, 1, self.stride, name="downsample_conv")(x)
       x = bn(name="downsample_bn")(x)
     return nn.relu(y + x)
 

@@ -163,6 +163,8 @@ def correlation_flow_loss(corr: jax.Array, corr_valid: jax.Array, rel_3dof: jax.
   kx = jnp.repeat(shifts, 2 * r + 1)  # channel k -> dx
   ky = jnp.tile(shifts, 2 * r + 1)  # channel k -> dy
   p = jnp.exp(log_p)
+  if not loss_cfg.flow_epe_weight:  # then only a logged term: no backward pass through it
+    p = jax.lax.stop_gradient(p)
   soft = jnp.stack([jnp.sum(p * kx, -1), jnp.sum(p * ky, -1)], axis=-1)  # [B, X, Y, 2]
   epe = jnp.sqrt(jnp.sum((soft - flow) ** 2, axis=-1) + 1e-12)
   count = jnp.maximum(jnp.sum(mask), 1.0)

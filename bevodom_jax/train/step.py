@@ -210,7 +210,8 @@ def create_train_state(cfg: config_lib.Config, mesh: Mesh, rng: jax.Array) -> Tr
 
 def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, loss_cfg,
                schedule, axis_name: str | None = None, ema_decay: float = 0.0,
-               freeze_backbone_steps: int = 0) -> tuple[TrainState, dict[str, jax.Array]]:
+               freeze_backbone_steps: int = 0,
+               chain_length: int = 1) -> tuple[TrainState, dict[str, jax.Array]]:
   """One optimiser update on `batch` (global under jit, device-local under shard_map).
 
   Args:
@@ -222,6 +223,8 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     ema_decay: `train.ema_decay`; the average is kept only when the state holds one.
     freeze_backbone_steps: `train.freeze_backbone_steps`: zero updates of `params["backbone"]`
       while `state.step` < it (the optimiser state still advances on its gradients).
+    chain_length: `data.pair_chain_length`: the batch (per device) is chains of that many pairs
+      sharing frames, each frame encoded once (`models.bevodom.chain_frames`).
   Returns:
     (new state, metrics): scalar global-batch means: `loss` and every loss term, `grad_norm`,
     `param_norm`, `lr` (the rate this update used), `finite` (loss and gradients finite).
@@ -234,7 +237,7 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     variables = {"params": params, "batch_stats": state.batch_stats}
     (pose, aux), new_vars = model.apply(variables, batch["images"], batch["K"],
                                         batch["cam_to_ego"], train=True, rngs={"dropout": rng},
-                                        mutable=["batch_stats"])
+                                        mutable=["batch_stats"], chain_length=chain_length)
     pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
     loss, terms = losses.pose_loss(pose, batch["rel_3dof"], loss_cfg)
     if loss_cfg.flow_weight or loss_cfg.flow_weight_end:
@@ -315,7 +318,8 @@ FORMS = ("jit", "shard_map")
 
 
 @functools.lru_cache(maxsize=32)
-def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str):
+def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str,
+                       chain_length: int = 1):
   tx = make_optimizer(train_cfg)
   schedule = make_lr_schedule(train_cfg)
   if train_cfg.freeze_backbone_steps and model_cfg.encoder.backbone == "compact":
@@ -323,7 +327,7 @@ def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str):
                      "backbone=compact has none)")
   rep, dat = sharding_lib.replicated(mesh), sharding_lib.data_sharded(mesh)
   extra = dict(ema_decay=train_cfg.ema_decay,
-               freeze_backbone_steps=train_cfg.freeze_backbone_steps)
+               freeze_backbone_steps=train_cfg.freeze_backbone_steps, chain_length=chain_length)
   if form == "jit":
     body = functools.partial(train_step, model=build_model(model_cfg), tx=tx, loss_cfg=loss_cfg,
                              schedule=schedule, **extra)
@@ -346,7 +350,8 @@ def make_train_step(cfg: config_lib.Config, mesh: Mesh, form: str | None = None)
   (`select_batch(batch, TRAIN_KEYS)`).
   """
   form = form or cfg.train.step_form
-  return _jitted_train_step(cfg.model, cfg.loss, _optimizer_cfg(cfg.train), mesh, form)
+  return _jitted_train_step(cfg.model, cfg.loss, _optimizer_cfg(cfg.train), mesh, form,
+                            cfg.data.pair_chain_length)
 
 
 @functools.lru_cache(maxsize=32)
