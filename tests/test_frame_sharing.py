@@ -87,6 +87,7 @@ def test_chained_loss_and_gradients_equal_the_unshared_ones():
                                err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.slow  # ~1 min: four train-step compiles; the gradient parity above is not slow
 @pytest.mark.parametrize("form", ["jit", "shard_map"])
 def test_chained_train_step_reports_the_unshared_loss(form):
   """The train step passes `data.pair_chain_length` to the model: the same loss and gradient

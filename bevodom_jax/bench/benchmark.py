@@ -1231,7 +1231,8 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                   "value": ratio, "value_of_minima": mine["min_s"] / best["min_s"],
                   "goal": "<= 2", "met": ratio <= 2.0})
   cpu = results["machine"]["backend"] == "cpu"
-  # Goals of issue 13 (README "Benchmarks"): the preset's own lowering (the first row of each).
+  # Goals of issue 13 (README "Benchmarks"), on the preset's own rows: its encoder stage, its
+  # step at its batch (the alternating one), the ratio to the baseline timed alongside it.
   for stage in [r for r in results.get("stages", []) if r["variant"] == "encoder"][:1]:
     if stage.get("fraction_of_gemm") is not None:
       out.append({"name": f"image encoder forward ({results['config']}, lowering "
