@@ -133,8 +133,9 @@ def chain_frames(images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, chain_l
   pairs = images.reshape(chains, chain_length, 2, height, width, 3)
   frames = jnp.concatenate([pairs[:, :1, 0], pairs[:, :, 1]], axis=1)  # [C, L + 1, H, W, 3]
   # Frame 0 of a chain takes its first pair's camera, frame k >= 1 the camera of pair k - 1.
-  take = lambda x: jnp.concatenate([x.reshape(chains, chain_length, *x.shape[1:])[:, :1],
-                                    x.reshape(chains, chain_length, *x.shape[1:])], axis=1)
+  def take(x):
+    per_chain = x.reshape(chains, chain_length, *x.shape[1:])
+    return jnp.concatenate([per_chain[:, :1], per_chain], axis=1)
   index = np.arange(chain_length)
   pair_frames = np.stack([index, index + 1], -1)[None] + (chain_length + 1) * np.arange(
       chains)[:, None, None]  # [C, L, 2]
