@@ -92,6 +92,19 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
   return out
 
 
+def read_ascii_lines(path: str, what: str, error: type = None) -> list[str]:
+  """The lines of the ASCII text file `path`; `error` (default `ConvertError`) naming the file
+  and `what` it should hold when it is missing or not ASCII text."""
+  error = error or ConvertError
+  if not os.path.isfile(path):
+    raise error(f"{path}: missing {what}")
+  try:
+    with open(path, encoding="ascii") as f:
+      return f.read().splitlines()
+  except (OSError, UnicodeDecodeError) as e:
+    raise error(f"{path}: cannot read {what} as ASCII text ({e})") from None
+
+
 def check_increasing(path: str, times: np.ndarray, lines: Sequence[int], what: str,
                      error: type = None) -> None:
   """`error` (default `ConvertError`) naming ``path:line`` at the first time not after its

@@ -58,13 +58,7 @@ def pose_from_ssc(ssc, degrees: bool) -> np.ndarray:
 
 
 def _read_lines(path: str, what: str) -> list[str]:
-  if not os.path.isfile(path):
-    raise NcltFormatError(f"{path}: missing {what}")
-  try:
-    with open(path, encoding="ascii") as f:
-      return f.read().splitlines()
-  except (OSError, UnicodeDecodeError) as e:
-    raise NcltFormatError(f"{path}: cannot read {what} as ASCII text ({e})") from None
+  return converted.read_ascii_lines(path, what, NcltFormatError)
 
 
 def _numbers(path: str, line: int, text: str, count: int, what: str,

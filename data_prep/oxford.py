@@ -43,13 +43,7 @@ class OxfordFormatError(converted.ConvertError):
 
 
 def _read_lines(path: str, what: str) -> list[str]:
-  if not os.path.isfile(path):
-    raise OxfordFormatError(f"{path}: missing {what}")
-  try:
-    with open(path, encoding="ascii") as f:
-      return f.read().splitlines()
-  except (OSError, UnicodeDecodeError) as e:
-    raise OxfordFormatError(f"{path}: cannot read {what} as ASCII text ({e})") from None
+  return converted.read_ascii_lines(path, what, OxfordFormatError)
 
 
 def _floats(path: str, line: int, fields: list[str], what: str) -> list[float]:

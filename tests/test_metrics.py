@@ -276,9 +276,42 @@ def test_scale_drift_matches_twin(walk):
                                rtol=1e-10)
     np.testing.assert_allclose(got["segment_log2"], want["segment_log2"], rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(got["segment_path_m"], want["segment_path_m"], rtol=1e-12)
+    np.testing.assert_allclose(got["segment_turn_deg"], want["segment_turn_deg"], atol=1e-6)
+    assert got["num_straight_segments"] == want["num_straight_segments"]
+    for key in ("scale_drift_straight", "scale_drift_turning"):
+      np.testing.assert_allclose(got[key], want[key], rtol=1e-10)
   # The estimate is 3 % long: log2(1.03) = 0.0426 on average, blurred by the noise.
   drift = metrics.scale_drift(gt, est)
   assert 0.02 < np.mean(drift["segment_log2"]) < 0.07
+
+
+def test_scale_drift_splits_straight_and_turning_segments():
+  # 20 m straight ahead, then a 90 deg left arc of radius 20 m (31.4 m) in 1 m steps; the
+  # estimate is twice as long on the straight and exact on the arc.
+  poses, est = [], []
+  for k in range(21):
+    poses.append(_se3(np.eye(3), [float(k), 0.0, 0.0]))
+    est.append(_se3(np.eye(3), [2.0 * k, 0.0, 0.0]))
+  for k in range(1, 32):
+    a = k / 20.0
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    offset = [20.0 * np.sin(a), 20.0 * (1.0 - np.cos(a)), 0.0]
+    poses.append(_se3(rot, [20.0 + offset[0], offset[1], 0.0]))
+    est.append(_se3(rot, [40.0 + offset[0], offset[1], 0.0]))
+  got = metrics.scale_drift(np.stack(poses), np.stack(est), segment_m=10.0)
+  # Segments [0, 10] and [10, 20] are straight (log2 2 = 1 each); the rest lie on the arc (its
+  # 1 m steps are chords of 2 R sin(1 / 40), so 11 steps make 10 m), turning (end - start) / 20
+  # rad each, estimated exactly.
+  bounds = got["segment_bounds"]
+  np.testing.assert_array_equal(bounds[:2], [[0, 10], [10, 20]])
+  assert len(bounds) == 4 and np.all(bounds[2:, 0] >= 20)
+  np.testing.assert_allclose(got["segment_turn_deg"],
+                             np.degrees(np.maximum(bounds[:, 1] - np.maximum(bounds[:, 0], 20),
+                                                   0) / 20.0), atol=1e-6)
+  assert got["num_straight_segments"] == 2
+  np.testing.assert_allclose(got["scale_drift_straight"], 1.0, rtol=1e-12)
+  np.testing.assert_allclose(got["scale_drift_turning"], 0.0, atol=1e-12)
+  np.testing.assert_allclose(got["scale_drift"], 0.5, rtol=1e-12)
 
 
 def test_scale_drift_skips_stationary_steps():

@@ -159,7 +159,8 @@ def report_markdown(all_metrics: dict[str, Any], cfg: config_lib.Config) -> str:
            "RTE / RRE: KITTI devkit (100-800 m, every 10th evaluated frame). ATE: mean translation "
            "error after SE(3) (and Sim(3), dagger) Umeyama alignment; RMSE in metrics.json. "
            f"D_scale: mean |log2(d / d_gt)| over consecutive {cfg.eval.scale_segment_m:g} m "
-           "stretches of GT path, d = straight-line displacement (paper eq. 5). "
+           "stretches of GT path, d = straight-line displacement (paper eq. 5); straight: "
+           f"the GT turns < {metrics_lib.STRAIGHT_TURN_DEG:g} deg over the stretch. "
            "BEV-ODOM is never scale-aligned; * = scaled once by the first 10 m of GT.", ""]
   for sequence, seq_metrics in all_metrics.items():
     info = seq_metrics["bev_odom"]["6dof"]
@@ -168,8 +169,8 @@ def report_markdown(all_metrics: dict[str, Any], cfg: config_lib.Config) -> str:
     for dof in ("3dof", "6dof"):
       lines += [f"**{dof.upper()}**", "",
                 "| method | RTE (%) | RRE (deg/100 m) | ATE SE(3) (m) | ATE Sim(3)^dagger (m) "
-                "| D_scale | D_scale per step |",
-                "|---|---|---|---|---|---|---|"]
+                "| D_scale | D_scale straight / turning (segments) | D_scale per step |",
+                "|---|---|---|---|---|---|---|---|"]
       for method in METHODS:
         if method not in seq_metrics:
           continue
@@ -177,6 +178,9 @@ def report_markdown(all_metrics: dict[str, Any], cfg: config_lib.Config) -> str:
         lines.append(f"| {_METHOD_TITLES[method]} | {_fmt(m['rte_pct'])} | "
                      f"{_fmt(m['rre_deg_per_100m'])} | {_fmt(m['ate_se3_mean_m'])} | "
                      f"{_fmt(m['ate_sim3_mean_m'])} | {_fmt(m['scale_drift'], 4)} | "
+                     f"{_fmt(m['scale_drift_straight'], 4)} / "
+                     f"{_fmt(m['scale_drift_turning'], 4)} ({m['num_straight_segments']} / "
+                     f"{m['num_scale_segments'] - m['num_straight_segments']}) | "
                      f"{_fmt(m['scale_drift_per_step'], 4)} |")
       lines.append("")
     lines += ["**Per pair** (consecutive evaluated frames, ground plane, no alignment)", "",

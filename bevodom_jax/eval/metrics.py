@@ -28,6 +28,9 @@ MIN_STEP_M = 0.01
 # Estimated displacements are floored here before the log (a zero estimate gives a large but
 # finite drift instead of inf).
 _MIN_DISPLACEMENT_M = 1e-9
+# A scale-drift segment whose GT orientation turns by less than this between its first and last
+# frame counts as straight (`scale_drift_straight`), else as turning (`scale_drift_turning`).
+STRAIGHT_TURN_DEG = 2.0
 
 # Ego axes from camera axes (DESIGN.md `cam_to_ego` rotation), f64[3, 3] read-only; kept for
 # callers and tests (`cam_axes_to_ego_axes` uses `poses.CAM_TO_EGO`).
@@ -265,9 +268,11 @@ def scale_drift(gt: Any, est: Any, *, segment_m: float = 10.0) -> dict[str, Any]
     gt, est: f64[N, 4, 4] absolute poses.
   Returns:
     dict(scale_drift, scale_drift_per_step, num_scale_segments, num_scale_steps,
-    segment_bounds i64[S, 2], segment_path_m f64[S] (GT path distance of each segment's middle,
-    for plots), segment_log2 f64[S] (signed log2(d / d^GT)), step_log2 f64[K]).
-    Without segments (or steps) the drift is NaN.
+    scale_drift_straight / scale_drift_turning (the same mean over the segments whose GT
+    rotation angle between first and last frame is below / at least STRAIGHT_TURN_DEG),
+    num_straight_segments, segment_bounds i64[S, 2], segment_path_m f64[S] (GT path distance of
+    each segment's middle, for plots), segment_log2 f64[S] (signed log2(d / d^GT)),
+    segment_turn_deg f64[S], step_log2 f64[K]). Without segments (or steps) a drift is NaN.
   """
   gt, est = _check_pair(gt, est)
   dist = trajectory_distances(gt)
@@ -279,6 +284,10 @@ def scale_drift(gt: Any, est: Any, *, segment_m: float = 10.0) -> dict[str, Any]
   bounds, d_gt, d_est = bounds[keep], d_gt[keep], d_est[keep]
   seg_log2 = np.log2(np.maximum(d_est, _MIN_DISPLACEMENT_M) / d_gt)
   seg_path = 0.5 * (dist[bounds[:, 0]] + dist[bounds[:, 1]])
+  turn = np.einsum("sji,sjk->sik", gt[bounds[:, 0], :3, :3], gt[bounds[:, 1], :3, :3])
+  seg_turn = np.degrees(np.arccos(np.clip((np.trace(turn, axis1=1, axis2=2) - 1.0) / 2.0,
+                                          -1.0, 1.0)))
+  straight = seg_turn < STRAIGHT_TURN_DEG
 
   step_gt = np.linalg.norm(relative_from_absolute(gt)[:, :3, 3], axis=1)
   step_est = np.linalg.norm(relative_from_absolute(est)[:, :3, 3], axis=1)
@@ -290,8 +299,11 @@ def scale_drift(gt: Any, est: Any, *, segment_m: float = 10.0) -> dict[str, Any]
 
   return {"scale_drift": _mean_abs(seg_log2), "scale_drift_per_step": _mean_abs(step_log2),
           "num_scale_segments": int(seg_log2.size), "num_scale_steps": int(step_log2.size),
+          "scale_drift_straight": _mean_abs(seg_log2[straight]),
+          "scale_drift_turning": _mean_abs(seg_log2[~straight]),
+          "num_straight_segments": int(np.sum(straight)),
           "segment_bounds": bounds, "segment_path_m": seg_path, "segment_log2": seg_log2,
-          "step_log2": step_log2}
+          "segment_turn_deg": seg_turn, "step_log2": step_log2}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,8 +348,11 @@ def _metrics_block(gt: np.ndarray, est: np.ndarray, segment_m: float) -> dict[st
       "ate_sim3_scale": ate_sim3["scale"],
       "scale_drift": scale["scale_drift"],
       "scale_drift_per_step": scale["scale_drift_per_step"],
+      "scale_drift_straight": scale["scale_drift_straight"],
+      "scale_drift_turning": scale["scale_drift_turning"],
       "scale_segment_m": float(segment_m),
       "num_scale_segments": scale["num_scale_segments"],
+      "num_straight_segments": scale["num_straight_segments"],
       "num_frames": int(gt.shape[0]),
       "gt_path_length_m": float(trajectory_distances(gt)[-1]),
   }
@@ -356,8 +371,9 @@ def evaluate_trajectory(gt: Any, est: Any, segment_m: float = 10.0, *,
   Returns:
     {"3dof": {...}, "6dof": {...}}, each with rte_pct, rre_deg_per_100m, num_segments,
     per_length, ate_se3_mean_m, ate_se3_rmse_m, ate_sim3_mean_m, ate_sim3_rmse_m, ate_sim3_scale,
-    scale_drift, scale_drift_per_step, scale_segment_m, num_scale_segments, num_frames,
-    gt_path_length_m (plain Python numbers; NaN where undefined).
+    scale_drift, scale_drift_per_step, scale_drift_straight, scale_drift_turning,
+    scale_segment_m, num_scale_segments, num_straight_segments, num_frames, gt_path_length_m
+    (plain Python numbers; NaN where undefined).
   """
   gt, est = _check_pair(gt, est)
   if pose_frame == "cam":

@@ -7,6 +7,7 @@ import os
 from typing import Any, Mapping
 
 import numpy as np
+from matplotlib import ticker
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -96,21 +97,28 @@ def plot_learning_curves(path: str | os.PathLike, series: Mapping[str, list[dict
   """Held-out per-pair translation error and |log2 scale error| against training minutes.
 
   `series`: variant -> rows with "minutes", "trans_err_m", "log2_scale_err" and the mean-motion
-  predictor's "mean_motion/trans_err_m", "mean_motion/log2_scale_err" (drawn dashed).
+  predictor's "mean_motion/trans_err_m", "mean_motion/log2_scale_err" (drawn dashed, black).
+  Log y axes (the first evaluations can be 10-20 x the last); past 10 variants the colours
+  repeat with another line style; the legend sits right of the axes.
   """
   fig, axes = _new_figure((11, 4.2), columns=2)
+  styles = ("-", "--", "-.", ":")
   for ax, key, title in ((axes[0], "trans_err_m", "per-pair translation error (m)"),
                          (axes[1], "log2_scale_err", "per-pair |log2 scale error|")):
     for index, (name, rows) in enumerate(series.items()):
-      color = f"C{index % 10}"
-      ax.plot([r["minutes"] for r in rows], [r[key] for r in rows], "-o", ms=3, color=color,
-              label=name)
+      ax.plot([r["minutes"] for r in rows], [r[key] for r in rows], marker="o", ms=3,
+              color=f"C{index % 10}", ls=styles[(index // 10) % len(styles)], label=name)
       if index == 0 and rows:
-        ax.axhline(rows[0][f"mean_motion/{key}"], color="0.4", ls="--", lw=1,
+        ax.axhline(rows[0][f"mean_motion/{key}"], color="k", ls=(0, (4, 2)), lw=1.5,
                    label="mean-motion predictor")
     ax.set_xlabel("training minutes")
     ax.set_title(title)
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-  axes[0].legend(fontsize=8)
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+    ax.grid(alpha=0.3, which="both")
+  handles, labels = axes[0].get_legend_handles_labels()
+  fig.legend(handles, labels, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8)
+  fig.tight_layout()
   _save_atomic(fig, path)

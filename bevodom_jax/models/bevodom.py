@@ -159,6 +159,7 @@ class ImageEncoder(nn.Module):
                train: bool) -> tuple[jax.Array, jax.Array]:
     cfg, enc, bn_axis = self.cfg, self.cfg.encoder, self.bn_axis_name
     dtype = compute_dtype(cfg.dtype)
+    lowering = lowering_lib.resolve(cfg.lowering)
     if frames.ndim != 4 or frames.shape[-1] != 3:
       raise ValueError(f"BEVOdom.encode: expected frames f32[N, H, W, 3], got {frames.shape}")
     num, height, width, _ = frames.shape
@@ -186,7 +187,7 @@ class ImageEncoder(nn.Module):
                                cfg.norm, enc.compact_stem, lift_rows=enc.lift_rows,
                                fine_highpass_sigma=enc.fine_highpass_sigma,
                                zero_init_head=enc.zero_init_head,
-                               lowering=lowering_lib.resolve(cfg.lowering), dtype=dtype,
+                               lowering=lowering, dtype=dtype,
                                bn_axis_name=bn_axis, name="encoder")
       depth_logits, context = encoder(frames.astype(dtype), train=train)
     else:
@@ -233,6 +234,7 @@ class BEVEncoder(nn.Module):
                train: bool) -> tuple[jax.Array, jax.Array]:
     cfg, corr_cfg = self.cfg, self.cfg.correlation
     dtype = compute_dtype(cfg.dtype)
+    lowering = lowering_lib.resolve(cfg.lowering)
     if corr_cfg.feature_norm not in FEATURE_NORMS:
       raise ValueError(f"model.correlation.feature_norm: expected one of {FEATURE_NORMS}, "
                        f"got {corr_cfg.feature_norm!r}")
@@ -240,14 +242,14 @@ class BEVEncoder(nn.Module):
     bev = lss.lift_splat(depth_probs, context, K.astype(jnp.float32),
                          cam_to_ego.astype(jnp.float32), image_hw=tuple(image_hw),
                          stride=cfg.encoder.lift_stride, lss_cfg=cfg.lss, halo=halo,
-                         lowering=lowering_lib.resolve(cfg.lowering))
+                         lowering=lowering)
     # Cells that pooled any frustum point (before any BEV conv), for the flow loss's mask.
     occupied = jax.lax.stop_gradient(
         (jnp.sum(jnp.abs(bev.astype(jnp.float32)), -1, keepdims=True) > 0).astype(jnp.float32))
     if corr_cfg.bev_conv_channels:
       bev = conv_bev(bev.astype(dtype), corr_cfg.bev_conv_channels, cfg.norm, train,
                      dtype=dtype, bn_axis_name=self.bn_axis_name,
-                     lowering=lowering_lib.resolve(cfg.lowering))
+                     lowering=lowering)
     if corr_cfg.feature_norm in ("centre", "centre_l2"):
       # Zero-mean over the occupied cells and exactly 0 where no frustum point landed: the
       # frustum's footprint is the same in both frames (it moves with the camera), so with

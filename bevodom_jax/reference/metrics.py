@@ -135,13 +135,14 @@ def ate(gt_xyz, est_xyz, with_scale):
   return {"mean": sum(errs) / len(errs), "rmse": math.sqrt(sq / len(errs)), "scale": c}
 
 
-def scale_drift(gt, est, segment_m=10.0, min_step_m=0.01):
+def scale_drift(gt, est, segment_m=10.0, min_step_m=0.01, straight_turn_deg=2.0):
   """Segments of segment_m GT path (end = first frame with path >= start + segment_m)."""
   gt = np.asarray(gt, dtype=np.float64)
   est = np.asarray(est, dtype=np.float64)
   dist = trajectory_distances(gt)
   seg_vals = []
   seg_path = []
+  seg_turn = []
   start = 0
   end = 1
   while end < len(gt):
@@ -151,6 +152,12 @@ def scale_drift(gt, est, segment_m=10.0, min_step_m=0.01):
       if d_gt >= min_step_m:
         seg_vals.append(math.log2(max(d_est, 1e-9) / d_gt))
         seg_path.append(0.5 * (dist[start] + dist[end]))
+        # rotation angle of R_start^T R_end: cos = (trace - 1) / 2
+        trace = 0.0
+        for i in range(3):
+          for k in range(3):
+            trace += gt[start, k, i] * gt[end, k, i]
+        seg_turn.append(math.degrees(math.acos(min(1.0, max(-1.0, (trace - 1.0) / 2.0)))))
       start = end
     end += 1
   step_vals = []
@@ -162,9 +169,13 @@ def scale_drift(gt, est, segment_m=10.0, min_step_m=0.01):
     if n_gt >= min_step_m:
       step_vals.append(math.log2(max(n_est, 1e-9) / n_gt))
   mean_abs = lambda v: sum(abs(a) for a in v) / len(v) if v else float("nan")
+  straight = [v for v, a in zip(seg_vals, seg_turn) if a < straight_turn_deg]
+  turning = [v for v, a in zip(seg_vals, seg_turn) if a >= straight_turn_deg]
   return {"scale_drift": mean_abs(seg_vals), "scale_drift_per_step": mean_abs(step_vals),
           "num_scale_segments": len(seg_vals), "segment_log2": np.array(seg_vals),
-          "segment_path_m": np.array(seg_path)}
+          "segment_path_m": np.array(seg_path), "segment_turn_deg": np.array(seg_turn),
+          "scale_drift_straight": mean_abs(straight), "scale_drift_turning": mean_abs(turning),
+          "num_straight_segments": len(straight)}
 
 
 def planar_3dof(poses):
