@@ -56,6 +56,10 @@ class DataConfig:
   # A pair is "large rotation" when its |yaw| lies in this band (degrees).
   rotation_min_deg: float = 15.0
   rotation_max_deg: float = 45.0
+  # Turn oversampling (not the authors'; DESIGN.md deviation 21): every epoch, frames with a
+  # large-rotation candidate draw this many more partners (by the same rule), so turns make up
+  # more of the training pairs. 0: one pair per frame (the authors').
+  rotation_repeat: int = 0
   # Chance that a training pair is seen mirrored left-right (images flipped, K and cam_to_ego
   # mirrored, (x, y, yaw) -> (x, -y, -yaw)): left and right turns equally often whatever the
   # drives' balance. 0 = the authors' setup (no augmentation); DESIGN.md deviation 18.

@@ -76,12 +76,14 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     # with the mirrored pairs.
     "lr-0.5-per-3000": ("train.lr_decay=0.5", "train.lr_decay_steps=3000"),
     "no-mirror-average": ("eval.mirror_average=false",),
+    # Before the ninth round: one training pair per frame, turns not oversampled.
+    "no-rotation-repeat": ("data.rotation_repeat=0",),
     "log-bins": ("model.lss.depth_spacing=log", "model.lss.depth_log_bins=32",
                  "model.lss.depth_max_m=40"),
     # Issue 13: the plain XLA ops (the same function, slower on CPU) and frame sharing.
     "lowering-xla": ("model.lowering=xla",),
-    "chain-2": ("data.pair_chain_length=2",),
-    "chain-4": ("data.pair_chain_length=4",),
+    "chain-2": ("data.pair_chain_length=2", "data.rotation_repeat=0"),
+    "chain-4": ("data.pair_chain_length=4", "data.rotation_repeat=0"),
 }
 
 

@@ -277,6 +277,35 @@ def test_every_frame_with_candidates_is_used_once_per_epoch(dataset):
       not np.array_equal(x.pairs, y.pairs) for x, y in zip(a, b))
 
 
+def test_rotation_repeat_oversamples_the_turning_frames(dataset):
+  """`data.rotation_repeat` R: frames with a rotation-list candidate appear 1 + R times an
+  epoch (each a fresh draw by the same rule), every other frame once; R = 0 is the old plan."""
+  _, out, _ = dataset
+  info = spec.read_manifest(out)
+  data = dataclasses.replace(DATA, rotation_min_deg=5.0)
+  base = ip.TrainPlan(info, data, seed=0)
+  plan = ip.TrainPlan(info, dataclasses.replace(data, rotation_repeat=2), seed=0)
+  turning = sum(int(s.turning.sum()) for s in plan.shards)
+  assert 0 < turning < sum(int(s.valid.sum()) for s in plan.shards)
+  assert plan.examples_per_epoch == base.examples_per_epoch + 2 * turning
+  by_file = {s.file: s for s in plan.shards}
+  for epoch in (0, 1):
+    groups, old = plan.epoch(epoch), base.epoch(epoch)
+    assert sum(len(g.pairs) for g in groups) == plan.examples_per_epoch
+    for g, g0 in zip(groups, old):
+      assert g.files == g0.files
+      turning_local = np.concatenate([by_file[f].turning for f in g.files])
+      counts = np.bincount(g.pairs[:, 0], minlength=len(turning_local))
+      valid_local = np.concatenate([by_file[f].valid for f in g.files])
+      np.testing.assert_array_equal(counts, np.where(turning_local, 3, valid_local.astype(int)))
+      # The first draw of every frame is the R = 0 plan's.
+      assert set(map(tuple, g0.pairs.tolist())) <= set(map(tuple, g.pairs.tolist()))
+  with pytest.raises(ValueError, match="rotation_repeat"):
+    ip.TrainPlan(info, dataclasses.replace(data, rotation_repeat=-1), seed=0)
+  with pytest.raises(ValueError, match="rotation_repeat"):
+    ip.TrainPlan(info, dataclasses.replace(data, rotation_repeat=1, pair_chain_length=2), seed=0)
+
+
 def test_deterministic_and_exactly_resumable(dataset):
   _, out, _ = dataset
   data = dataclasses.replace(DATA, train_sequences=("01",))

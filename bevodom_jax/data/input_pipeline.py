@@ -15,8 +15,10 @@ cheap to resume):
   distance in [pair_min_dist_m, pair_max_dist_m] ("near"), and the subset whose |yaw change| lies
   in [rotation_min_deg, rotation_max_deg] ("rot"). Per epoch, frame i takes a partner from "rot"
   with probability `rotation_prob` when "rot" is non-empty, else from "near" (the authors' rule);
-  frames without any candidate are not used. Draws are counter-based hashes of
-  (seed, epoch, sequence id, frame index): deterministic and independent of the host split.
+  frames without any candidate are not used. With `rotation_repeat` R > 0, frames whose "rot" is
+  non-empty draw R more partners by the same rule (turn oversampling). Draws are counter-based
+  hashes of (seed, epoch, sequence id, frame index): deterministic and independent of the host
+  split.
 - Epoch e: the shards in a seeded order, cut into groups of `G = max(1, shuffle_buffer //
   max shard frames)` shards. A group's frames are decoded and resized once (parallel,
   deterministic order) into one uint8 tensor; its pairs are emitted in a seeded random order
@@ -188,6 +190,7 @@ class _Shard:
   rot: np.ndarray
   frame_index: np.ndarray  # i64[n]
   valid: np.ndarray  # bool[n]: has at least one candidate
+  turning: np.ndarray  # bool[n]: has a rotation-list candidate (`data.rotation_repeat`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,6 +214,12 @@ class TrainPlan:
     if data_cfg.pair_chain_length < 1:
       raise ValueError(f"data.pair_chain_length: expected >= 1, got "
                        f"{data_cfg.pair_chain_length}")
+    if data_cfg.rotation_repeat < 0:
+      raise ValueError(f"data.rotation_repeat: expected >= 0, got {data_cfg.rotation_repeat}")
+    if data_cfg.rotation_repeat and data_cfg.pair_chain_length > 1:
+      raise ValueError(f"data.rotation_repeat={data_cfg.rotation_repeat} (turn oversampling) "
+                       f"cannot be combined with data.pair_chain_length="
+                       f"{data_cfg.pair_chain_length} (frame sharing): set data.rotation_repeat=0")
     shards = [s for name in data_cfg.train_sequences for s in info.sequence(name).shards]
     mine = shards[process_index::process_count]
     if not mine:
@@ -224,8 +233,10 @@ class TrainPlan:
       lo, hi = s.first_frame, s.first_frame + s.num_frames
       near, rot = pair_candidates(seq.ego_poses_3dof[lo:hi], data_cfg)
       self.shards.append(_Shard(s.file, seq.id, lo, s.num_frames, near, rot,
-                                np.arange(lo, hi, dtype=np.int64), near.any(1) | rot.any(1)))
-    self.examples_per_epoch = int(sum(s.valid.sum() for s in self.shards))
+                                np.arange(lo, hi, dtype=np.int64), near.any(1) | rot.any(1),
+                                rot.any(1)))
+    self.examples_per_epoch = int(sum(s.valid.sum() + data_cfg.rotation_repeat * s.turning.sum()
+                                      for s in self.shards))
     if self.examples_per_epoch == 0:
       raise ValueError(
           f"no training pairs: no frame of {data_cfg.train_sequences} has another frame within "
@@ -264,6 +275,17 @@ class TrainPlan:
           from_rot.append(rot[i][:, None])
           mirror.append(u[3][i] < self.data_cfg.mirror_prob)
           keys.append(u[2][i])
+          # Turn oversampling: frames with a rotation-list candidate draw again, by the same rule.
+          for r in range(1, self.data_cfg.rotation_repeat + 1):
+            u = [hash_uniform(self.seed, epoch, purpose, s.seq_id, s.frame_index, r)
+                 for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER,
+                                 _PURPOSE_MIRROR)]
+            j, rot = sample_partners(s.near, s.rot, self.data_cfg.rotation_prob, u[0], u[1])
+            i = np.flatnonzero((j >= 0) & s.turning)
+            pairs.append(np.stack([i + offset, j[i] + offset], 1)[:, None])
+            from_rot.append(rot[i][:, None])
+            mirror.append(u[3][i] < self.data_cfg.mirror_prob)
+            keys.append(u[2][i])
         else:
           walk, rot_steps, start = chain_walks(j, rot, chain, u[2])
           pairs.append(np.stack([walk[:, :-1], walk[:, 1:]], -1) + offset)  # [P, L, 2]

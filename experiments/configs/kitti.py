@@ -73,7 +73,8 @@ def _compact_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
 
 def _cpu_data(d: config_lib.DataConfig) -> config_lib.DataConfig:
   # The synthetic test drives reach 14.6 m/s: every 2nd frame keeps each eval step within the
-  # 7 x 7 correlation range (+-2.4 m) and the 0-3 m training band (KITTI: 09:2, 10:3).
+  # 0-3 m training band (83-86 % of them within the 7 x 7 correlation's +-2.4 m; KITTI: 09:2,
+  # 10:3).
   # Forward pairs only (the test direction): the sign of the motion need not be learned.
   # Half the pairs mirrored left-right: drives turn one way more often than the other (the
   # default world's training drives turn left 3 x as often as right), and without it the
@@ -117,8 +118,15 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
   if name == "paper-corr9":
     return _r(base, name=name, model=_r(m, correlation=_r(m.correlation, max_shift=4)))
   if name in ("cpu", "cpu-long"):
+    data = _cpu_data(base.data)
+    if name == "cpu":
+      # Turn oversampling: frames with a 5-45 deg partner draw 2 more pairs an epoch (DESIGN.md,
+      # deviation 21): RTE 12.9 / 30.4 -> 7.1 / 7.5 % on the default world, 22.7 / 14.0 -> 12.4
+      # / 8.5 % on the suburb one, D_scale unchanged (docs/learning/README.md, ninth round).
+      # `cpu-long` is not measured with it yet.
+      data = _r(data, rotation_repeat=2)
     # Dense supervision of the correlation from the GT pose (DESIGN.md, "Learning on CPU").
-    return _r(base, name=name, data=_cpu_data(base.data), model=_compact_model(m),
+    return _r(base, name=name, data=data, model=_compact_model(m),
               loss=_r(base.loss, flow_weight=1.0),
               train=_cpu_train(base.train, 1000 if name == "cpu" else 4800,
                                400 if name == "cpu" else 1000),
