@@ -37,17 +37,12 @@ LENGTH_BINS_M = (0.0, 0.6, 0.9, 1.2, 1.5, 1.8, 2.1, 2.4, 2.7, 3.0, np.inf)
 LAGS = (1, 3, 5, 10)
 
 
-def relative_steps(poses: np.ndarray) -> np.ndarray:
-  """T_{k<-k+1} f64[N-1, 4, 4] of consecutive poses f64[N, 4, 4] (KITTI: frame k+1 in k)."""
-  return np.linalg.inv(poses[:-1]) @ poses[1:]
-
-
 def pair_log2_errors(gt: np.ndarray, est: np.ndarray, min_motion_m: float
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(GT length f64[M], estimated length f64[M], log2(est / GT) f64[M], NaN where the GT moves
   less than `min_motion_m`) of the M consecutive pairs."""
-  d_gt = np.linalg.norm(relative_steps(gt)[:, :3, 3], axis=1)
-  d_est = np.linalg.norm(relative_steps(est)[:, :3, 3], axis=1)
+  d_gt = np.linalg.norm(metrics.relative_from_absolute(gt)[:, :3, 3], axis=1)
+  d_est = np.linalg.norm(metrics.relative_from_absolute(est)[:, :3, 3], axis=1)
   with np.errstate(divide="ignore"):
     log2 = np.where(d_gt >= min_motion_m, np.log2(np.maximum(d_est, 1e-9) / d_gt), np.nan)
   return d_gt, d_est, log2
@@ -79,11 +74,10 @@ def autocorrelation(x: np.ndarray, lags=LAGS) -> dict[int, float]:
 def drift_with_gt_pairs(gt: np.ndarray, est: np.ndarray, replace: np.ndarray,
                         segment_m: float = 10.0) -> float:
   """D_scale of `est` after its pairs where `replace` (bool[M]) is set take the GT motion."""
-  rel = np.where(np.asarray(replace, bool)[:, None, None], relative_steps(gt), relative_steps(est))
-  poses = [np.eye(4)]
-  for r in rel:
-    poses.append(poses[-1] @ r)
-  return float(metrics.scale_drift(gt, np.stack(poses), segment_m=segment_m)["scale_drift"])
+  rel = np.where(np.asarray(replace, bool)[:, None, None], metrics.relative_from_absolute(gt),
+                 metrics.relative_from_absolute(est))
+  return float(metrics.scale_drift(gt, metrics.chain_relative(rel),
+                                   segment_m=segment_m)["scale_drift"])
 
 
 def _load(run: str, sequence: str) -> tuple[np.ndarray, np.ndarray]:
@@ -113,7 +107,8 @@ def report(runs: list[str], sequence: str, *, min_motion_m: float, long_m: float
       raise ValueError(f"{run}: sequence {sequence} was evaluated on other frames than in "
                        f"{runs[0]}; runs can only be compared on the same frames")
     moving = np.isfinite(log2)
-    rel_gt = relative_steps(gt)  # camera axes: the yaw turns about the camera's y (down) axis
+    # Camera axes: the yaw turns about the camera's y (down) axis.
+    rel_gt = metrics.relative_from_absolute(gt)
     turn = np.degrees(np.abs(np.arctan2(rel_gt[:, 0, 2], rel_gt[:, 2, 2])))
     turning = turn > turn_deg
     lines += [f"### {run}", "",
@@ -133,7 +128,8 @@ def report(runs: list[str], sequence: str, *, min_motion_m: float, long_m: float
     classes = {f"short (< {short_m:g} m)": d_gt < short_m, f"long (> {long_m:g} m)": d_gt > long_m,
                f"turning (> {turn_deg:g} deg)": turning}
     drifts = {name: drift_with_gt_pairs(gt, est, m, segment_m) for name, m in classes.items()}
-    lines += [f"D_scale {drift_with_gt_pairs(gt, est, np.zeros(len(d_gt), bool), segment_m):.3f}; "
+    drift = metrics.scale_drift(gt, est, segment_m=segment_m)["scale_drift"]
+    lines += [f"D_scale {drift:.3f}; "
               "with the GT motion for the pairs that are "
               + ", ".join(f"{name} [{int(classes[name].sum())}]: {d:.3f}"
                           for name, d in drifts.items()), ""]

@@ -270,19 +270,16 @@ class TrainPlan:
              for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER, _PURPOSE_MIRROR)]
         j, rot = sample_partners(s.near, s.rot, self.data_cfg.rotation_prob, u[0], u[1])
         if chain == 1:
-          i = np.flatnonzero(j >= 0)
-          pairs.append(np.stack([i + offset, j[i] + offset], 1)[:, None])  # [P, 1, 2]
-          from_rot.append(rot[i][:, None])
-          mirror.append(u[3][i] < self.data_cfg.mirror_prob)
-          keys.append(u[2][i])
-          # Turn oversampling: frames with a rotation-list candidate draw again, by the same rule.
-          for r in range(1, self.data_cfg.rotation_repeat + 1):
-            u = [hash_uniform(self.seed, epoch, purpose, s.seq_id, s.frame_index, r)
-                 for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER,
-                                 _PURPOSE_MIRROR)]
-            j, rot = sample_partners(s.near, s.rot, self.data_cfg.rotation_prob, u[0], u[1])
-            i = np.flatnonzero((j >= 0) & s.turning)
-            pairs.append(np.stack([i + offset, j[i] + offset], 1)[:, None])
+          # Draw r = 0: every frame; r = 1..R (turn oversampling): frames with a rotation-list
+          # candidate draw again by the same rule, from their own hashes.
+          for r in range(self.data_cfg.rotation_repeat + 1):
+            if r:
+              u = [hash_uniform(self.seed, epoch, purpose, s.seq_id, s.frame_index, r)
+                   for purpose in (_PURPOSE_LIST, _PURPOSE_PICK, _PURPOSE_PAIR_ORDER,
+                                   _PURPOSE_MIRROR)]
+              j, rot = sample_partners(s.near, s.rot, self.data_cfg.rotation_prob, u[0], u[1])
+            i = np.flatnonzero((j >= 0) & (s.turning if r else True))
+            pairs.append(np.stack([i + offset, j[i] + offset], 1)[:, None])  # [P, 1, 2]
             from_rot.append(rot[i][:, None])
             mirror.append(u[3][i] < self.data_cfg.mirror_prob)
             keys.append(u[2][i])
