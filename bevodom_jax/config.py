@@ -87,6 +87,10 @@ class EncoderConfig:
   backbone: str = "resnet50"
   # Stem of the compact encoder: "patch4" (4 x 4 patches, one dense layer) or "conv5".
   compact_stem: str = "patch4"
+  # Trunk of the compact encoder: "basic" (stem + 3 BasicBlocks) or "efficientnet_lite0"
+  # (EfficientNet-Lite0 to stride 8, 40 channels; ImageNet weights through `pretrained`,
+  # docs/pretrained.md).
+  compact_trunk: str = "basic"
   # Compact encoder: its 1x1 head emits `lift_rows` sub-rows per stride-8 feature row (depth to
   # space), so the lift sees rows 8 / lift_rows pixels apart while the blocks stay at stride 8.
   # Ground points of a forward motion only line up between frames when the lifted rows are dense
@@ -112,7 +116,8 @@ class EncoderConfig:
   dcn: str = "deformable"
   dcn_groups: int = 4
   use_camera_se: bool = True
-  # ImageNet weights for the ResNet backbone (docs/pretrained.md): a folder written by
+  # ImageNet weights for the ResNet backbone, or the compact encoder's EfficientNet-Lite0 trunk
+  # (docs/pretrained.md): a folder written by
   # `python -m bevodom_jax.pretrained convert`, or the torchvision .pth / timm .safetensors file
   # itself (converted on first use into the run cache). Empty: random init.
   pretrained: str = ""

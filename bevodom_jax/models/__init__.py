@@ -2,7 +2,8 @@
 
 Modules, in reading order: `resnet` (the ResNet backbone), `fpn` (SECOND-FPN neck), `depth_net`
 (depth distribution and context, camera-aware, deformable conv), `compact` (the small CPU
-encoder in place of the three), `pose_decoder` (the MLP head), `flow_fit` (the parameter-free
+encoder in place of the three; `efficientnet_lite`, its ImageNet-initialisable trunk option),
+`pose_decoder` (the MLP head), `flow_fit` (the parameter-free
 read-out), `bevodom` (`BEVOdom`: the wiring of the stages, with `bevodom_jax.lss` and
 `bevodom_jax.correlation`).
 """

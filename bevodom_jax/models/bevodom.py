@@ -33,6 +33,7 @@ from bevodom_jax import lowering as lowering_lib
 from bevodom_jax import lss
 from bevodom_jax.models.compact import OUTPUT_STRIDE as COMPACT_STRIDE
 from bevodom_jax.models.compact import CompactEncoder
+from bevodom_jax.models.efficientnet_lite import NAME as EFFICIENTNET_LITE
 from bevodom_jax.models import flow_fit
 from bevodom_jax.models.depth_net import DepthNet
 from bevodom_jax.models.fpn import SecondFPN
@@ -169,9 +170,11 @@ class ImageEncoder(nn.Module):
     image_hw = (height, width)
     K, cam_to_ego = K.astype(jnp.float32), cam_to_ego.astype(jnp.float32)
     if enc.backbone == "compact":
-      if enc.freeze_bn or enc.pretrained:
-        raise ValueError("model.encoder.freeze_bn / pretrained: need a ResNet backbone "
-                         "(model.encoder.backbone=compact has none)")
+      if (enc.freeze_bn or enc.pretrained) and enc.compact_trunk != EFFICIENTNET_LITE:
+        raise ValueError(f"model.encoder.freeze_bn / pretrained: need a ResNet backbone or "
+                         f"model.encoder.compact_trunk={EFFICIENTNET_LITE} (the compact "
+                         f"encoder's {enc.compact_trunk!r} trunk has no BatchNorm to freeze and "
+                         f"no ImageNet weights)")
       if enc.output_stride != COMPACT_STRIDE:
         raise ValueError(f"model.encoder.output_stride: the compact encoder has stride "
                          f"{COMPACT_STRIDE}, got {enc.output_stride}")
@@ -187,6 +190,7 @@ class ImageEncoder(nn.Module):
                                cfg.norm, enc.compact_stem, lift_rows=enc.lift_rows,
                                fine_highpass_sigma=enc.fine_highpass_sigma,
                                zero_init_head=enc.zero_init_head,
+                               trunk=enc.compact_trunk, freeze_bn=enc.freeze_bn,
                                lowering=lowering, dtype=dtype,
                                bn_axis_name=bn_axis, name="encoder")
       depth_logits, context = encoder(frames.astype(dtype), train=train)

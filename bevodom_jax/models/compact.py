@@ -7,6 +7,10 @@
           the context then adds a linear embedding of each (8 / k) x 8 pixel patch or, with
           `fine_highpass_sigma`, of the patch's mean of the image minus its Gaussian blur)
 
+Trunk `"efficientnet_lite0"` (`model.encoder.compact_trunk`): the stem and the three blocks are
+replaced by EfficientNet-Lite0 up to stride 8 (40 channels; `models/efficientnet_lite.py`), the
+trunk that ImageNet weights can initialise (`model.encoder.pretrained`, docs/pretrained.md).
+
 Stem: "patch4" (default) embeds each 4 x 4 pixel patch with one dense layer (the ConvNeXt stem;
 on XLA CPU a GEMM, ~50x faster than the conv stem's forward + backward at 96 x 320, measured),
 "conv5" is a 5x5/2 conv + 3x3/2 max pool (the ResNet-like stem). N is `norm` ("group" in the CPU
@@ -27,10 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from bevodom_jax import lowering as lowering_lib
+from bevodom_jax.models import efficientnet_lite
 from bevodom_jax.models.resnet import BasicBlock, conv, norm_layer
 
 OUTPUT_STRIDE = 8
 STEMS = ("patch4", "conv5")
+TRUNKS = ("basic", efficientnet_lite.NAME)
 
 
 def _blur_matrix(n: int, sigma: float) -> np.ndarray:
@@ -115,16 +121,13 @@ class CompactEncoder(nn.Module):
   lift_rows: int = 1  # sub-rows per output row (depth to space): rows at stride 8 / lift_rows
   fine_highpass_sigma: float = 0.0  # > 0: the fine embedding reads cell means of `highpass`
   zero_init_head: bool = False  # the 1x1 head starts at 0: depth = the prior, context = fine
+  trunk: str = "basic"  # TRUNKS: the stem + BasicBlocks, or EfficientNet-Lite0 to stride 8
+  freeze_bn: bool = False  # the Lite trunk's BN keeps its (ImageNet) statistics in training
   lowering: str = "xla"  # `model.lowering` (`bevodom_jax.lowering`)
   dtype: Any = jnp.float32
   bn_axis_name: str | None = None
 
-  @nn.compact
-  def __call__(self, images: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array]:
-    if images.ndim != 4 or images.shape[-1] != 3:
-      raise ValueError(f"CompactEncoder: expected images f32[B, H, W, 3], got {images.shape}")
-    if self.stem not in STEMS:
-      raise ValueError(f"model.encoder.stem: expected one of {STEMS}, got {self.stem!r}")
+  def _basic_trunk(self, images: jax.Array, train: bool) -> jax.Array:
     block = dict(dtype=self.dtype, bn_axis_name=self.bn_axis_name, norm=self.norm,
                  lowering=self.lowering)
     stem_norm = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
@@ -139,6 +142,22 @@ class CompactEncoder(nn.Module):
     x = BasicBlock(self.width, **block, name="block1")(x, train=train)
     x = BasicBlock(2 * self.width, 2, **block, name="block2")(x, train=train)
     x = BasicBlock(2 * self.width, **block, name="block3")(x, train=train)
+    return x
+
+  @nn.compact
+  def __call__(self, images: jax.Array, *, train: bool) -> tuple[jax.Array, jax.Array]:
+    if images.ndim != 4 or images.shape[-1] != 3:
+      raise ValueError(f"CompactEncoder: expected images f32[B, H, W, 3], got {images.shape}")
+    if self.trunk not in TRUNKS:
+      raise ValueError(f"model.encoder.compact_trunk: expected one of {TRUNKS}, got {self.trunk!r}")
+    if self.stem not in STEMS:
+      raise ValueError(f"model.encoder.stem: expected one of {STEMS}, got {self.stem!r}")
+    if self.trunk == efficientnet_lite.NAME:
+      x = efficientnet_lite.EfficientNetLiteTrunk(self.lowering, self.dtype, self.bn_axis_name,
+                                                  name="trunk")(images,
+                                                                train=train and not self.freeze_bn)
+    else:
+      x = self._basic_trunk(images, train)
     channels = self.depth_bins + self.context_channels
     head_init = nn.initializers.zeros if self.zero_init_head else nn.initializers.lecun_normal()
     out = nn.Conv(self.lift_rows * channels, (1, 1), dtype=self.dtype, kernel_init=head_init,
