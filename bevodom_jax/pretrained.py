@@ -137,8 +137,9 @@ def _lite_trunk_keys(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
   for k, v in state.items():
     if k.startswith(("_conv_head.", "_bn1.", "_fc.")):
       continue
-    if k.startswith("_blocks.") and int(k.split(".")[1]) >= len(efficientnet_lite.BLOCKS):
-      continue
+    block = k.split(".")[1] if k.startswith("_blocks.") else ""
+    if block.isdigit() and int(block) >= len(efficientnet_lite.BLOCKS):
+      continue  # anything else malformed stays, to be named as an unknown key
     out[k] = v
   return out
 

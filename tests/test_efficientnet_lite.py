@@ -127,6 +127,8 @@ def test_conversion_keeps_the_trunk_and_drops_the_rest():
      r"wrong shape of '_blocks.3._depthwise_conv.weight': \(144, 1, 3, 3\).*\(144, 1, 5, 5\)"),
     (lambda s: s.update({"_blocks.1._se_reduce.weight": np.zeros((4, 96, 1, 1), np.float32)}),
      "unknown key '_blocks.1._se_reduce.weight'"),
+    (lambda s: s.update({"_blocks.x._bn0.weight": np.zeros((4,), np.float32)}),
+     "unknown key '_blocks.x._bn0.weight'"),
 ])
 def test_lite_conversion_errors_name_the_key(edit, message):
   state = lite0_state()

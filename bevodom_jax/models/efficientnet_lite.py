@@ -91,7 +91,9 @@ class EfficientNetLiteTrunk(nn.Module):
   """`__call__(images f32[B, H, W, 3], train=) -> f32[B, ceil(H / 8), ceil(W / 8), 40]`.
 
   `train` switches BatchNorm to batch statistics; the compact encoder passes `train and not
-  model.encoder.freeze_bn` (with ImageNet weights the presets freeze it: mmdet's `norm_eval`).
+  model.encoder.freeze_bn` (the ImageNet runs of docs/pretrained.md freeze it: mmdet's
+  `norm_eval`). A random start draws every kernel He-normal over flax's fan-out of its shape
+  (k^2 C for the depthwise kernels, not TF's k^2); each conv is followed by BatchNorm.
   """
 
   lowering: str = "xla"
