@@ -364,15 +364,15 @@ def target(enc_cfg) -> tuple[str, ...]:
 def load_backbone(enc_cfg) -> dict[str, dict]:
   """The `model.encoder.pretrained` weights for the ResNet (or Lite trunk) of `enc_cfg`, checked
   against it."""
-  want = "/".join(target(enc_cfg))
-  want_arch = enc_cfg.compact_trunk if want == "encoder/trunk" else enc_cfg.backbone
+  lite = target(enc_cfg) != ("backbone",)
+  key, want_arch = (("compact_trunk", enc_cfg.compact_trunk) if lite
+                    else ("backbone", enc_cfg.backbone))
   path = resolve(enc_cfg.pretrained)
   variables, meta = load(path)
   if meta["arch"] != want_arch:
-    key = "compact_trunk" if want == "encoder/trunk" else "backbone"
     raise PretrainedError(f"wrong architecture: model.encoder.{key}={want_arch} but "
                           f"{path} holds {meta['arch']} weights")
-  if want_arch != LITE and meta["base_width"] != enc_cfg.base_width:
+  if not lite and meta["base_width"] != enc_cfg.base_width:
     raise PretrainedError(f"model.encoder.base_width={enc_cfg.base_width} but {path} holds "
                           f"base width {meta['base_width']} (torchvision: 64); set "
                           f"model.encoder.base_width={meta['base_width']}")

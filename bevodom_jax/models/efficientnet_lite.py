@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bevodom_jax import lowering as lowering_lib
+from bevodom_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD
 
 NAME = "efficientnet_lite0"
 STEM_CHANNELS = 32
@@ -33,11 +34,8 @@ STEM_CHANNELS = 32
 # three stages of EfficientNet-Lite0: r1_k3_s1_e1_o16, r2_k3_s2_e6_o24, r2_k5_s2_e6_o40).
 BLOCKS = ((3, 1, 1, 16), (3, 2, 6, 24), (3, 1, 6, 24), (5, 2, 6, 40), (5, 1, 6, 40))
 OUTPUT_CHANNELS = BLOCKS[-1][3]
-OUTPUT_STRIDE = 8
 BN_EPS = 1e-3  # TensorFlow's EfficientNet
 BN_MOMENTUM = 0.99
-_IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-_IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
 def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
@@ -112,8 +110,8 @@ class EfficientNetLiteTrunk(nn.Module):
   @nn.compact
   def __call__(self, images: jax.Array, *, train: bool) -> jax.Array:
     # ImageNet normalisation -> RGB in [0, 255] -> (x - 127) / 128, the Lite checkpoints' input.
-    scale = jnp.asarray(_IMAGENET_STD * 255.0 / 128.0, images.dtype)
-    shift = jnp.asarray((_IMAGENET_MEAN * 255.0 - 127.0) / 128.0, images.dtype)
+    scale = jnp.asarray(IMAGENET_STD * 255.0 / 128.0, images.dtype)
+    shift = jnp.asarray((IMAGENET_MEAN * 255.0 - 127.0) / 128.0, images.dtype)
     x = images * scale + shift
     _, height, width, _ = x.shape
     pads = (same_padding(height, 3, 2), same_padding(width, 3, 2))
