@@ -291,8 +291,9 @@ class TrainConfig:
   # Train/eval step form (bevodom_jax/train/step.py): "shard_map" (per-device body, explicit pmean;
   # only all-reduce collectives) or "jit" (GSPMD partitions the global-batch body).
   step_form: str = "shard_map"
-  # The backbone's params get zero updates for the first N steps (BEV-ODOM2 holds its pretrained
-  # parts for 2,000); Adam's moments see its gradients meanwhile. 0: off.
+  # The part that can start pretrained (the ResNet backbone, or the compact encoder's Lite trunk)
+  # gets zero updates for the first N steps (BEV-ODOM2 holds its pretrained parts for 2,000);
+  # Adam's moments see its gradients meanwhile. 0: off.
   freeze_backbone_steps: int = 0
 
 

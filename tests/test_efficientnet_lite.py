@@ -149,27 +149,37 @@ def _lite_config(*extra: str):
                          "train.batch_size=1", "train.ema_decay=0.9", *extra)
 
 
-def test_train_state_gets_the_weights_and_freeze_bn_keeps_them(tmp_path):
+def test_train_state_gets_the_weights_and_freezing_holds_them(tmp_path):
   """create_train_state puts the weights into encoder/trunk (params, EMA, BN statistics); with
-  freeze_bn a train step leaves the statistics as loaded and still trains the trunk."""
+  freeze_bn the statistics stay as loaded, and train.freeze_backbone_steps=1 holds the trunk's
+  weights for the first step while the encoder's head trains, then the trunk trains too."""
   variables, meta = pretrained.convert_state_dict(lite0_state())
   pretrained.save(variables, meta, str(tmp_path / "lite0"))
   mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=1))
   cfg = _lite_config(f"model.encoder.pretrained={tmp_path / 'lite0'}",
-                     "model.encoder.freeze_bn=true")
+                     "model.encoder.freeze_bn=true", "train.freeze_backbone_steps=1")
   state = train_lib.create_train_state(cfg, mesh, train_lib.init_rngs(0)[0])
   host = lib.host_tree(state)
   lib.assert_trees_equal(host.params["encoder"]["trunk"], variables["params"], "params")
   lib.assert_trees_equal(host.ema_params["encoder"]["trunk"], variables["params"], "ema")
   lib.assert_trees_equal(host.batch_stats["encoder"]["trunk"], variables["batch_stats"], "stats")
   step = train_lib.make_train_step(cfg, mesh)
-  batch = sharding.host_to_global(lib.synthetic_batch(cfg, 0), mesh, 1)
-  state, metrics = step(state, batch, sharding.put_replicated(train_lib.init_rngs(0)[1], mesh))
-  assert bool(metrics["finite"])
-  after = lib.host_tree(state)
-  lib.assert_trees_equal(after.batch_stats["encoder"]["trunk"], variables["batch_stats"], "frozen")
-  with pytest.raises(AssertionError):
-    lib.assert_trees_equal(after.params["encoder"]["trunk"], variables["params"], "trains")
+  rng = sharding.put_replicated(train_lib.init_rngs(0)[1], mesh)
+  seen = []
+  for position in range(2):
+    batch = sharding.host_to_global(lib.synthetic_batch(cfg, position), mesh, 1)
+    state, metrics = step(state, batch, rng)
+    assert bool(metrics["finite"])
+    seen.append(lib.host_tree(state))
+  for after in seen:
+    lib.assert_trees_equal(after.batch_stats["encoder"]["trunk"], variables["batch_stats"],
+                           "frozen statistics")
+  lib.assert_trees_equal(seen[0].params["encoder"]["trunk"], variables["params"], "frozen step")
+  with pytest.raises(AssertionError):  # the rest of the encoder trains meanwhile
+    lib.assert_trees_equal(seen[0].params["encoder"]["head"], host.params["encoder"]["head"],
+                           "head")
+  with pytest.raises(AssertionError):  # the second step moves the trunk
+    lib.assert_trees_equal(seen[1].params["encoder"]["trunk"], variables["params"], "trains")
 
 
 def test_lite_options_validated():
@@ -182,3 +192,8 @@ def test_lite_options_validated():
   enc = config_lib.EncoderConfig(backbone="compact", pretrained="x")  # the basic trunk
   with pytest.raises(pretrained.PretrainedError, match="compact_trunk=efficientnet_lite0"):
     pretrained.load_backbone(enc)
+  basic = lib.test_config("model.encoder.backbone=compact", "model.encoder.output_stride=8",
+                          "train.freeze_backbone_steps=2")
+  mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=1))
+  with pytest.raises(ValueError, match="freeze_backbone_steps.*compact_trunk 'basic'"):
+    train_lib.make_train_step(basic, mesh)

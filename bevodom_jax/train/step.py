@@ -208,9 +208,16 @@ def create_train_state(cfg: config_lib.Config, mesh: Mesh, rng: jax.Array) -> Tr
 # Steps (pure bodies).
 
 
+def _map_subtree(tree: dict, path: tuple[str, ...], fn: Callable[[Any], Any]) -> dict:
+  """A copy of the nested dict `tree` with `tree[path[0]]...[path[-1]]` replaced by fn(it)."""
+  head, *rest = path
+  return dict(tree, **{head: _map_subtree(tree[head], tuple(rest), fn) if rest
+                       else fn(tree[head])})
+
+
 def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, loss_cfg,
                schedule, axis_name: str | None = None, ema_decay: float = 0.0,
-               freeze_backbone_steps: int = 0,
+               freeze_backbone_steps: int = 0, freeze_path: tuple[str, ...] = ("backbone",),
                chain_length: int = 1) -> tuple[TrainState, dict[str, jax.Array]]:
   """One optimiser update on `batch` (global under jit, device-local under shard_map).
 
@@ -221,8 +228,10 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     rng: the dropout base key; the step (and under shard_map the device index) is folded in.
     axis_name: None under jit; the mesh axis under shard_map (explicit pmean of grads/metrics).
     ema_decay: `train.ema_decay`; the average is kept only when the state holds one.
-    freeze_backbone_steps: `train.freeze_backbone_steps`: zero updates of `params["backbone"]`
-      while `state.step` < it (the optimiser state still advances on its gradients).
+    freeze_backbone_steps: `train.freeze_backbone_steps`: zero updates of the params under
+      `freeze_path` while `state.step` < it (the optimiser state still advances on its gradients).
+    freeze_path: the frozen subtree, `pretrained.target(model.encoder)`: ("backbone",) for a
+      ResNet, ("encoder", "trunk") for the compact encoder's Lite trunk.
     chain_length: `data.pair_chain_length`: the batch (per device) is chains of that many pairs
       sharing frames, each frame encoded once (`models.bevodom.chain_frames`).
   Returns:
@@ -265,8 +274,8 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
     # Masked after Adam, not before: its moments keep tracking the backbone's gradients, so the
     # first unfrozen updates are the usual size (zeroed gradients would make them ~3x larger).
     frozen = state.step < freeze_backbone_steps
-    updates = dict(updates, backbone=jax.tree.map(lambda u: jnp.where(frozen, 0.0, u).astype(
-        u.dtype), updates["backbone"]))
+    updates = _map_subtree(updates, freeze_path, lambda tree: jax.tree.map(
+        lambda u: jnp.where(frozen, 0.0, u).astype(u.dtype), tree))
   new_params = optax.apply_updates(state.params, updates)
   grad_norm = optax.tree.norm(grads)
   metrics = dict(terms)
@@ -322,12 +331,20 @@ def _jitted_train_step(model_cfg, loss_cfg, train_cfg, mesh: Mesh, form: str,
                        chain_length: int = 1):
   tx = make_optimizer(train_cfg)
   schedule = make_lr_schedule(train_cfg)
-  if train_cfg.freeze_backbone_steps and model_cfg.encoder.backbone == "compact":
-    raise ValueError("train.freeze_backbone_steps: needs a ResNet backbone (model.encoder."
-                     "backbone=compact has none)")
+  freeze_path = ("backbone",)
+  if train_cfg.freeze_backbone_steps:
+    from bevodom_jax import pretrained  # no torch: only the layout of the pretrained parts
+    try:
+      freeze_path = pretrained.target(model_cfg.encoder)
+    except pretrained.PretrainedError:
+      raise ValueError("train.freeze_backbone_steps: needs a part that can start pretrained: a "
+                       "ResNet backbone or model.encoder.compact_trunk=efficientnet_lite0 (got "
+                       f"backbone {model_cfg.encoder.backbone!r}, compact_trunk "
+                       f"{model_cfg.encoder.compact_trunk!r})") from None
   rep, dat = sharding_lib.replicated(mesh), sharding_lib.data_sharded(mesh)
   extra = dict(ema_decay=train_cfg.ema_decay,
-               freeze_backbone_steps=train_cfg.freeze_backbone_steps, chain_length=chain_length)
+               freeze_backbone_steps=train_cfg.freeze_backbone_steps, freeze_path=freeze_path,
+               chain_length=chain_length)
   if form == "jit":
     body = functools.partial(train_step, model=build_model(model_cfg), tx=tx, loss_cfg=loss_cfg,
                              schedule=schedule, **extra)
