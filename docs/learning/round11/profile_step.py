@@ -1,0 +1,87 @@
+"""Where the `cpu` train step's time goes: a per-thunk trace, summed by model part.
+
+  PYTHONPATH=. python docs/learning/round11/profile_step.py [--set KEY=VALUE ...] [--top 30]
+
+Times the AOT-compiled step (8 pairs, state donated and fed back), records three steps with
+`jax.profiler` (Perfetto trace), maps each XLA:CPU thunk to the `op_name` of its HLO instruction
+(forward or backward: "transpose(" in the name) and prints the milliseconds per step by model part.
+Thunks without an op name are listed by their own name (on jax 0.10.2 these are mostly the convs'
+kernel gradients, `f32[Cout, 3, 3, Cin]` outputs).
+"""
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import re
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+from bevodom_jax import config as config_lib
+from bevodom_jax.bench import benchmark as bench
+from bevodom_jax.train import sharding as sharding_lib
+from experiments.configs import kitti as presets
+
+STEPS = 3
+
+
+def main() -> None:
+  p = argparse.ArgumentParser()
+  p.add_argument("--set", dest="overrides", action="append", default=[])
+  p.add_argument("--top", type=int, default=30)
+  args = p.parse_args()
+  cfg = config_lib.apply_overrides(presets.get_config("cpu"), args.overrides)
+  mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
+  init_rng, dropout_rng = bench.train_lib.init_rngs(cfg.train.seed)
+  holder = {"state": bench.train_lib.create_train_state(cfg, mesh, init_rng)}
+  batch = bench.train_batch(cfg, 8, mesh)
+  rng = jax.device_put(dropout_rng, sharding_lib.replicated(mesh))
+  compiled = bench.train_lib.make_train_step(cfg, mesh).lower(holder["state"], batch, rng).compile()
+  op_names = {}
+  for line in compiled.as_text().splitlines():
+    m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?metadata=\{op_name=\"([^\"]+)\"", line)
+    if m:
+      op_names.setdefault(m.group(1), m.group(2))
+
+  def step():
+    holder["state"], metrics = compiled(holder["state"], batch, rng)
+    jax.block_until_ready(metrics)
+
+  for _ in range(3):
+    step()
+  times = []
+  for _ in range(8):
+    start = time.perf_counter()
+    step()
+    times.append(time.perf_counter() - start)
+  print(f"step: median {1e3 * np.median(times):.1f} ms over {len(times)} (8 pairs)")
+  with tempfile.TemporaryDirectory() as trace_dir:
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+      for _ in range(STEPS):
+        step()
+    with gzip.open(glob.glob(f"{trace_dir}/**/*.json.gz", recursive=True)[0]) as f:
+      events = json.load(f)
+  events = events["traceEvents"] if isinstance(events, dict) else events
+  by_part = collections.Counter()
+  for e in events:
+    name = e.get("name", "")
+    if e.get("ph") != "X" or name.startswith(("ThunkExecutor", "$")):
+      continue
+    op = op_names.get(name)
+    if op is None:
+      by_part[f"(no op name) {name}"] += e.get("dur", 0)
+      continue
+    parts = [q for q in op.split("/") if not q.startswith(("jit(", "jvp(", "transpose("))]
+    by_part[("bwd " if "transpose(" in op else "fwd ") + "/".join(parts[:3])] += e.get("dur", 0)
+  total = sum(by_part.values())
+  print(f"thunks: {total / STEPS / 1e3:.1f} ms per step (summed; they may overlap)")
+  for part, us in by_part.most_common(args.top):
+    print(f"{us / STEPS / 1e3:8.2f} ms  {part}")
+
+
+if __name__ == "__main__":
+  main()
