@@ -116,6 +116,22 @@ def host_tree(tree):
     return jax.tree.map(np.asarray, jax.device_get(tree))
 
 
+def train_steps(cfg, mesh, state, count: int) -> list:
+  """Runs `count` train steps of 1-device batches `synthetic_batch(cfg, 0..count - 1)` from
+  `state` (donated); checks each step's metrics are finite; returns the state after each, as NumPy."""
+  from bevodom_jax.train import sharding, step as train_lib
+
+  step = train_lib.make_train_step(cfg, mesh)
+  rng = sharding.put_replicated(train_lib.init_rngs(0)[1], mesh)
+  seen = []
+  for position in range(count):
+    batch = sharding.host_to_global(synthetic_batch(cfg, position), mesh, 1)
+    state, metrics = step(state, batch, rng)
+    assert bool(metrics["finite"])
+    seen.append(host_tree(state))
+  return seen
+
+
 def restore_final(workdir: str, cfg, mesh):
   """The newest checkpoint's state of a finished run, as NumPy."""
   from bevodom_jax.train import checkpoint, step as train_lib

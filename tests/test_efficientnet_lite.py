@@ -163,14 +163,7 @@ def test_train_state_gets_the_weights_and_freezing_holds_them(tmp_path):
   lib.assert_trees_equal(host.params["encoder"]["trunk"], variables["params"], "params")
   lib.assert_trees_equal(host.ema_params["encoder"]["trunk"], variables["params"], "ema")
   lib.assert_trees_equal(host.batch_stats["encoder"]["trunk"], variables["batch_stats"], "stats")
-  step = train_lib.make_train_step(cfg, mesh)
-  rng = sharding.put_replicated(train_lib.init_rngs(0)[1], mesh)
-  seen = []
-  for position in range(2):
-    batch = sharding.host_to_global(lib.synthetic_batch(cfg, position), mesh, 1)
-    state, metrics = step(state, batch, rng)
-    assert bool(metrics["finite"])
-    seen.append(lib.host_tree(state))
+  seen = lib.train_steps(cfg, mesh, state, 2)
   for after in seen:
     lib.assert_trees_equal(after.batch_stats["encoder"]["trunk"], variables["batch_stats"],
                            "frozen statistics")

@@ -398,15 +398,8 @@ def test_freeze_backbone_steps_then_train():
                         "model.encoder.freeze_bn=true", "train.step_form=jit")
   mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=1))
   state = train_lib.create_train_state(cfg, mesh, train_lib.init_rngs(0)[0])
-  step = train_lib.make_train_step(cfg, mesh)
-  rng = sharding.put_replicated(train_lib.init_rngs(0)[1], mesh)
   first = lib.host_tree(state)
-  seen = []
-  for position in range(3):
-    batch = sharding.host_to_global(lib.synthetic_batch(cfg, position), mesh, 1)
-    state, metrics = step(state, batch, rng)
-    assert bool(metrics["finite"])
-    seen.append(lib.host_tree(state))
+  seen = lib.train_steps(cfg, mesh, state, 3)
   for s in seen[:2]:  # frozen: the backbone holds still while the rest trains
     lib.assert_trees_equal(s.params["backbone"], first.params["backbone"], "frozen backbone")
     with pytest.raises(AssertionError):

@@ -23,7 +23,6 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from bevodom_jax import lowering as lowering_lib
 from bevodom_jax.data.input_pipeline import IMAGENET_MEAN, IMAGENET_STD

@@ -24,6 +24,7 @@ import numpy as np
 from bevodom_jax import config as config_lib
 from bevodom_jax.bench import benchmark as bench
 from bevodom_jax.train import sharding as sharding_lib
+from bevodom_jax.train import step as train_lib
 from experiments.configs import kitti as presets
 
 STEPS = 3
@@ -36,11 +37,11 @@ def main() -> None:
   args = p.parse_args()
   cfg = config_lib.apply_overrides(presets.get_config("cpu"), args.overrides)
   mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
-  init_rng, dropout_rng = bench.train_lib.init_rngs(cfg.train.seed)
-  holder = {"state": bench.train_lib.create_train_state(cfg, mesh, init_rng)}
+  init_rng, dropout_rng = train_lib.init_rngs(cfg.train.seed)
+  holder = {"state": train_lib.create_train_state(cfg, mesh, init_rng)}
   batch = bench.train_batch(cfg, 8, mesh)
   rng = jax.device_put(dropout_rng, sharding_lib.replicated(mesh))
-  compiled = bench.train_lib.make_train_step(cfg, mesh).lower(holder["state"], batch, rng).compile()
+  compiled = train_lib.make_train_step(cfg, mesh).lower(holder["state"], batch, rng).compile()
   op_names = {}
   for line in compiled.as_text().splitlines():
     m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?metadata=\{op_name=\"([^\"]+)\"", line)
