@@ -232,6 +232,13 @@ class DecoderConfig:
   flow_fit_robust_iters: int = 2  # Cauchy re-weightings (scale: one cell) after the first fit
   # > 0: soft-argmax only over the shifts within this many cells of each cell's best shift.
   flow_fit_local: int = 0
+  # One refinement stage (models/refine.py; DESIGN.md deviation 23; readout "mlp"): frame t+1's
+  # BEV maps resampled (bilinear) at where the first estimate T1 moves frame t's cells, correlated
+  # again with frame t's, and a second decoder of the same layout ("refine_decoder", its own
+  # weights) reads the residual motion R; the output is T1 R. T1 is held fixed for the resampling.
+  # False: one pass (paper).
+  refine: bool = False
+  refine_max_dist_m: float = 1.0  # the residual's translation = tanh(.) * this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,6 +272,9 @@ class LossConfig:
   # Linear ramp of the flow weight to `flow_weight_end` over `flow_anneal_steps` (0: constant).
   flow_weight_end: float = 0.0
   flow_anneal_steps: int = 0
+  # With model.decoder.refine: weight of the same pose loss on the first estimate T1 (the final
+  # T1 R always has weight 1). Without it the first decoder learns only through the final pose.
+  refine_first_weight: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)

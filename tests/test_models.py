@@ -332,17 +332,24 @@ def _staged_forward(model, variables, images, K, cam_to_ego):
   bev, occupied = run("to_bev", probs, context, K2, cam_to_ego2, image_hw=(height, width),
                       train=False)
   corr, corr_valid = run("correlate", bev, occupied)
-  return run("decode", corr, train=False), {"bev": bev, "corr": corr, "corr_valid": corr_valid}
+  pose = first_pose = run("decode", corr, train=False)
+  if model.cfg.decoder.refine:
+    pose = run("refine", bev, occupied, first_pose, train=False)
+  return pose, {"bev": bev, "corr": corr, "corr_valid": corr_valid, "first_pose": first_pose}
 
 
-@pytest.mark.parametrize("preset", ["smoke", "cpu"])
+@pytest.mark.parametrize("preset", ["smoke", "cpu", "cpu+refine"])
 def test_stage_methods_compose_to_the_model(preset, smoke):
-  """`__call__` is the composition of encode / to_bev / correlate / decode (what the benchmark
-  times), for both encoder families; the stages' variables partition the model's."""
+  """`__call__` is the composition of encode / to_bev / correlate / decode [/ refine] (what the
+  benchmark times), for both encoder families; the stages' variables partition the model's."""
   if preset == "smoke":
     _, model, variables, (images, K, cam_to_ego, _) = smoke
   else:  # the compact encoder with a BEV conv + GroupNorm, at a smaller input
-    model = models.build_model(kitti_configs.get_config(preset).model)
+    model_cfg = kitti_configs.get_config("cpu").model
+    if preset == "cpu+refine":
+      model_cfg = dataclasses.replace(model_cfg, decoder=dataclasses.replace(model_cfg.decoder,
+                                                                             refine=True))
+    model = models.build_model(model_cfg)
     assert model.cfg.encoder.backbone == "compact" and model.cfg.correlation.bev_conv_channels
     K, cam_to_ego = _camera(2, (64, 192))
     images = np.random.default_rng(0).normal(size=(2, 2, 64, 192, 3)).astype(np.float32)
@@ -365,8 +372,10 @@ def test_stage_methods_compose_to_the_model(preset, smoke):
     np.testing.assert_allclose(np.asarray(staged[key]), np.asarray(aux[key]), rtol=1e-5,
                                atol=1e-6)
   for key in ("xy", "cossin"):
-    np.testing.assert_allclose(np.asarray(staged_pose[key]), np.asarray(pose[key]), rtol=1e-5,
-                               atol=1e-6)
+    for got, want in ((staged_pose, pose), (staged["first_pose"], aux["first_pose"])):
+      np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), rtol=1e-5,
+                                 atol=1e-6)
+  assert ("refine_decoder" in variables["params"]) == (preset == "cpu+refine")
 
 
 @pytest.mark.slow

@@ -261,6 +261,8 @@ class StreamPredictor:
     v_enc = bevodom.stage_variables(self.variables, "encode")
     v_bev = bevodom.stage_variables(self.variables, "to_bev")
     v_dec = bevodom.stage_variables(self.variables, "decode")
+    v_refine = bevodom.stage_variables(self.variables, "refine")
+    refine = self.cfg.model.decoder.refine
     self._mirror = self.cfg.eval.mirror_average
 
     def encode(frame, K, c2e):
@@ -271,9 +273,11 @@ class StreamPredictor:
     def decode(bev_a, occ_a, bev_b, occ_b):
       # One pair per view: rows 2 v + t of the correlation's input (t = 0: previous frame).
       pairs = lambda a, b: jnp.stack([a, b], 1).reshape(-1, *a.shape[1:])
-      corr, valid = model.apply({}, pairs(bev_a, bev_b), pairs(occ_a, occ_b),
-                                method="correlate")
+      bev, occupied = pairs(bev_a, bev_b), pairs(occ_a, occ_b)
+      corr, valid = model.apply({}, bev, occupied, method="correlate")
       pose = model.apply(v_dec, corr, valid, train=False, method="decode")
+      if refine:
+        pose = model.apply(v_refine, bev, occupied, pose, train=False, method="refine")
       xyyaw = jnp.concatenate([pose["xy"].astype(jnp.float32),
                                poses_lib.cossin_to_yaw(pose["cossin"])[:, None]], axis=1)
       return poses_lib.mirror_average(xyyaw[0], xyyaw[1]) if self._mirror else xyyaw[0]

@@ -9,6 +9,8 @@
       correlate: F1 = frame t, F2 = frame t+1 -> correlation (float32) [B, X, Y, (2r + 1)^2] [/ C]
       decode:    PoseDecoder (readout "mlp") or flow_fit.flow_fit_pose ("flow_fit")
                  -> {"xy", "cossin"}
+      refine:    (model.decoder.refine) F2 resampled under that pose, correlated with F1 again,
+                 a second PoseDecoder -> residual, composed (models/refine.py)
 
 `BEVOdom.__call__` is the composition of the four stage methods; each can be run on its own with
 `model.apply(stage_variables(variables, "encode"), ..., method="encode")` (the benchmark's model
@@ -35,6 +37,7 @@ from bevodom_jax.models.compact import OUTPUT_STRIDE as COMPACT_STRIDE
 from bevodom_jax.models.compact import CompactEncoder
 from bevodom_jax.models.efficientnet_lite import NAME as EFFICIENTNET_LITE
 from bevodom_jax.models import flow_fit
+from bevodom_jax.models import refine as refine_lib
 from bevodom_jax.models.depth_net import DepthNet
 from bevodom_jax.models.fpn import SecondFPN
 from bevodom_jax.models.pose_decoder import PoseDecoder
@@ -53,6 +56,7 @@ STAGE_MODULES = {
     "to_bev": ("bev_conv", "bev_norm"),
     "correlate": (),
     "decode": ("decoder",),
+    "refine": ("refine_decoder",),
 }
 STAGES = tuple(STAGE_MODULES)
 
@@ -282,7 +286,8 @@ class BEVOdom(nn.Module):
   aux: "depth_probs" f32[B, 2, h, w, D], "context" f32[B, 2, h, w, C],
        "bev" f32[B, 2, X + 2 halo, Y + 2 halo, C] (crop + halo, after the optional BEV conv and
        feature normalisation), "corr" f32[B, X, Y, K] (after the optional / C), "corr_valid"
-       f32[B, X, Y, K] (1 where both cells of the shift pooled frustum points).
+       f32[B, X, Y, K] (1 where both cells of the shift pooled frustum points), "first_pose"
+       (the first estimate T1 of `decode`; the pose itself without model.decoder.refine).
   Training needs `mutable=["batch_stats"]` and, with ASPP dropout, `rngs={"dropout": key}`.
   `bn_axis_name`: mesh axis every BatchNorm reduces its statistics over (the shard_map train step;
   None under plain jit, where BN already sees the global batch).
@@ -294,8 +299,10 @@ class BEVOdom(nn.Module):
     to_bev(depth_probs, context, K2, cam_to_ego2, *, image_hw, train) -> (bev, occupied)
     correlate(bev, occupied=None, *, impl=None) -> (corr, corr_valid or None)
     decode(corr, corr_valid=None, *, train) -> pose
+    refine(bev, occupied, pose, *, train) -> pose   (only with model.decoder.refine)
   The stages' submodules share this module's scope, so the variable tree is flat: backbone, neck,
-  depth_net (ResNet family) or encoder (compact), bev_conv, bev_norm (with a BEV conv), decoder.
+  depth_net (ResNet family) or encoder (compact), bev_conv, bev_norm (with a BEV conv), decoder,
+  refine_decoder (with refine).
   """
 
   cfg: config_lib.ModelConfig
@@ -310,17 +317,22 @@ class BEVOdom(nn.Module):
     dec = self.cfg.decoder
     if dec.readout not in READOUTS:
       raise ValueError(f"model.decoder.readout: expected one of {READOUTS}, got {dec.readout!r}")
+    if dec.refine and dec.readout != "mlp":
+      raise ValueError(f"model.decoder.refine needs readout 'mlp', got {dec.readout!r}")
     if dec.readout == "flow_fit":
       return  # no parameters
-    self.decoder = PoseDecoder(dec.conv_channels, dec.conv_strides, dec.use_batchnorm,
-                               dec.input_batchnorm, dec.mlp_width, dec.head_width,
-                               dec.max_dist_m, dtype=compute_dtype(self.cfg.dtype),
-                               bn_axis_name=self.bn_axis_name, norm=self.cfg.norm,
-                               identity_rotation_init=dec.identity_rotation_init,
-                               rotation_kernel_scale=dec.rotation_kernel_scale,
-                               input_softmax_temperature=dec.input_softmax_temperature,
-                               pooled_temperature=dec.pooled_temperature,
-                               lowering=lowering_lib.resolve(self.cfg.lowering))
+    decoder = lambda max_dist_m: PoseDecoder(
+        dec.conv_channels, dec.conv_strides, dec.use_batchnorm, dec.input_batchnorm,
+        dec.mlp_width, dec.head_width, max_dist_m, dtype=compute_dtype(self.cfg.dtype),
+        bn_axis_name=self.bn_axis_name, norm=self.cfg.norm,
+        identity_rotation_init=dec.identity_rotation_init,
+        rotation_kernel_scale=dec.rotation_kernel_scale,
+        input_softmax_temperature=dec.input_softmax_temperature,
+        pooled_temperature=dec.pooled_temperature,
+        lowering=lowering_lib.resolve(self.cfg.lowering))
+    self.decoder = decoder(dec.max_dist_m)
+    if dec.refine:
+      self.refine_decoder = decoder(dec.refine_max_dist_m)
 
   def encode(self, frames: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
              train: bool) -> tuple[jax.Array, jax.Array]:
@@ -352,6 +364,20 @@ class BEVOdom(nn.Module):
                                     local=dec.flow_fit_local)
     return self.decoder(corr, corr_valid, train=train)
 
+  def refine(self, bev: jax.Array, occupied: jax.Array, pose: dict, *, train: bool) -> dict:
+    """bev f32[2B, X', Y', C], occupied f32[2B, X', Y', 1] (row 2b + t), pose (T1, from
+    `decode`) -> T1 R: frame t+1's maps resampled under T1 (held fixed), correlated with frame
+    t's again, R read by the refine decoder (`models.refine`; only with model.decoder.refine)."""
+    halo = self.cfg.correlation.max_shift if self.cfg.correlation.halo else 0
+    first = jax.tree.map(jax.lax.stop_gradient, pose)
+    pairs = lambda x: x.reshape(-1, 2, *x.shape[1:])
+    warp = lambda x: refine_lib.warp_next_frame(pairs(x)[:, 1], first, self.cfg.lss, halo)
+    stack = lambda x, warped: jnp.stack([pairs(x)[:, 0], warped], 1).reshape(x.shape)
+    # A resampled cell counts as pooled where its four corners were (bilinear weight ~1).
+    occupied_next = (warp(occupied) > 1.0 - 1e-3).astype(jnp.float32)
+    corr, corr_valid = self.correlate(stack(bev, warp(bev)), stack(occupied, occupied_next))
+    return refine_lib.compose(pose, self.refine_decoder(corr, corr_valid, train=train))
+
   def __call__(self, images: jax.Array, K: jax.Array, cam_to_ego: jax.Array, *,
                train: bool, chain_length: int = 1) -> tuple[dict, dict]:
     if images.ndim != 5 or images.shape[1] != 2 or images.shape[-1] != 3:
@@ -374,11 +400,15 @@ class BEVOdom(nn.Module):
           jnp.take(x, pair_frames, axis=0) for x in (depth_probs, context, bev, occupied))
     corr, corr_valid = self.correlate(bev, occupied)
     pose = self.decode(corr, corr_valid, train=train)
+    first_pose = pose
+    if self.cfg.decoder.refine:
+      pose = self.refine(bev, occupied, pose, train=train)
     aux = {
         "depth_probs": depth_probs.reshape(batch, 2, *depth_probs.shape[1:]),
         "context": context.reshape(batch, 2, *context.shape[1:]),
         "bev": bev.reshape(batch, 2, *bev.shape[1:]),  # [B, 2, X', Y', C]
         "corr": corr,
         "corr_valid": corr_valid,
+        "first_pose": first_pose,  # T1 (the pose itself without refinement)
     }
     return pose, aux

@@ -249,6 +249,12 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
                                         mutable=["batch_stats"], chain_length=chain_length)
     pose = jax.tree.map(lambda x: x.astype(jnp.float32), pose)
     loss, terms = losses.pose_loss(pose, batch["rel_3dof"], loss_cfg)
+    if model.cfg.decoder.refine and loss_cfg.refine_first_weight:
+      first_pose = jax.tree.map(lambda x: x.astype(jnp.float32), aux["first_pose"])
+      first_loss, first_terms = losses.pose_loss(first_pose, batch["rel_3dof"], loss_cfg)
+      loss = loss + loss_cfg.refine_first_weight * first_loss
+      terms = dict(terms, first_trans_err_m=first_terms["trans_err_m"],
+                   first_yaw_err_deg=first_terms["yaw_err_deg"])
     if loss_cfg.flow_weight or loss_cfg.flow_weight_end:
       flow_loss, flow_terms = losses.correlation_flow_loss(
           aux["corr"], aux["corr_valid"], batch["rel_3dof"], model.cfg.lss,

@@ -118,13 +118,17 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
   if name == "paper-corr9":
     return _r(base, name=name, model=_r(m, correlation=_r(m.correlation, max_shift=4)))
   if name in ("cpu", "cpu-long"):
-    data = _cpu_data(base.data)
-    if name == "cpu":
-      # Turn oversampling: frames with a 5-45 deg partner draw 2 more pairs an epoch (DESIGN.md,
-      # deviation 21): RTE 12.9 / 30.4 -> 7.1 / 7.5 % on the default world, 22.7 / 14.0 -> 12.4
-      # / 8.5 % on the suburb one, D_scale unchanged (docs/learning/README.md, ninth round).
-      # `cpu-long` is not measured with it yet.
-      data = _r(data, rotation_repeat=2)
+    # Turn oversampling: frames with a 5-45 deg partner draw 2 more pairs an epoch (DESIGN.md,
+    # deviation 21): RTE 12.9 / 30.4 -> 7.1 / 7.5 % on the default world, 22.7 / 14.0 -> 12.4
+    # / 8.5 % on the suburb one, D_scale unchanged (docs/learning/README.md, ninth round).
+    data = _r(_cpu_data(base.data), rotation_repeat=2)
+    if name == "cpu-long":
+      # The network input from just above the horizon (the KITTI rig's is at 0.49 of the
+      # height): 1.67 x the pixel rows on the road for the same input size and step. With turn
+      # oversampling, per-pair 0.129 / 0.118 -> 0.120 / 0.104 m, RTE 3.14 / 5.04 -> 2.33 /
+      # 3.95 %, D_scale 0.078 / 0.072 -> 0.077 / 0.060 (docs/learning/README.md, twelfth round).
+      # `cpu` (1,000 steps) is not measured with it.
+      data = _r(data, image_rows=(0.4, 1.0))
     # Dense supervision of the correlation from the GT pose (DESIGN.md, "Learning on CPU").
     return _r(base, name=name, data=data, model=_compact_model(m),
               loss=_r(base.loss, flow_weight=1.0),
