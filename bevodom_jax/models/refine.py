@@ -16,22 +16,23 @@ motion R = T1^{-1} T, and T = T1 R.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
 from bevodom_jax import config as config_lib
+from bevodom_jax import lss
 
 
 def window_cell_centres(lss_cfg: config_lib.LSSConfig, halo: int) -> tuple[jax.Array, jax.Array]:
   """Ego (x, y) in metres of the centre of every cell of the crop widened by `halo` cells,
   f32[X + 2 halo, Y + 2 halo] each (the window that `lss.lift_splat(..., halo=)` pools)."""
-  cell = lss_cfg.cell_m
   num_x, num_y = lss_cfg.crop_shape
-  ix = jnp.arange(num_x + 2 * halo, dtype=jnp.float32) + (lss_cfg.crop_x0 - halo)
-  iy = jnp.arange(num_y + 2 * halo, dtype=jnp.float32) + (lss_cfg.crop_y0 - halo)
-  px = lss_cfg.grid_min_m[0] + (ix + 0.5) * cell
-  py = lss_cfg.grid_min_m[1] + (iy + 0.5) * cell
-  return tuple(jnp.meshgrid(px, py, indexing="ij"))
+  window = dataclasses.replace(lss_cfg, crop_x0=lss_cfg.crop_x0 - halo,
+                               crop_y0=lss_cfg.crop_y0 - halo,
+                               crop_shape=(num_x + 2 * halo, num_y + 2 * halo))
+  return lss.crop_cell_centres(window)
 
 
 def warp_next_frame(maps: jax.Array, motion: dict, lss_cfg: config_lib.LSSConfig,
