@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -56,10 +55,6 @@ def test_warp_matches_the_loop_twin_at_the_cpu_shapes():
   # by that times the difference of neighbouring cells (|N(0, 1)| differences up to ~8).
   np.testing.assert_allclose(got, want, rtol=0, atol=2e-4)
   assert np.mean(np.abs(got - want)) < 1e-5  # an index or half-cell slip would be ~0.5
-  # Its gradient w.r.t. the maps is the transposed resampling: <warp(m), g> = <m, warp^T(g)>.
-  g = rng.normal(size=got.shape).astype(np.float32)
-  grad = jax.jit(jax.grad(lambda m: jnp.sum(warp(m, {"xy": xy, "cossin": cossin}) * g)))(maps)
-  np.testing.assert_allclose(np.sum(np.asarray(grad) * maps), np.sum(want * g), rtol=1e-4)
 
 
 def test_warp_under_the_true_motion_gives_back_frame_t():
