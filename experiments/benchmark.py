@@ -10,7 +10,7 @@ timed with `block_until_ready`: median and p90, `cost_analysis()` FLOPs and byte
 Sections (`--only`, default all): limits (fp32 GEMM FLOP/s, copy bandwidth), kernels (lift-splat
 splats and correlation forms, parity-checked before timing, at the `--kernel-config` shapes),
 stages (the model's own: image encoder + depth distribution, lift-splat + BEV conv, correlation,
-decoder), inference (frames/s), predict (`experiments.predict`'s per-frame path on synthetic
+decoder, and the refinement where the preset has it), inference (frames/s), predict (`experiments.predict`'s per-frame path on synthetic
 KITTI-size PNGs: frames/s end to end incl. decode, and model only), train (pairs/s), scaling
 (train step vs `--batch` values and vs 1, 2, 4, .. `--devices`), memory (`--memory-config` train
 step at `--memory-batch`, shape-only compile), allocators (Linux CPU: the train step in

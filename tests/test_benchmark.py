@@ -5,6 +5,7 @@ bytes of a known copy, roofline arithmetic) and that every kernel variant passes
 here asserts a speed.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevodom_jax import correlation, lowering, lss
+from bevodom_jax import correlation, lowering, lss, models
 from bevodom_jax.bench import benchmark
 from experiments.configs import kitti as presets
 
@@ -193,6 +194,31 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   section = benchmark.markdown_section(results)
   assert "Limits: fp32 GEMM" in section and "allocator" in section and "| target (" in section
   assert "Allocator (train step" in section
+
+
+def test_stages_time_the_refinement(fast_compiles):
+  """With `model.decoder.refine` the stage chain ends in the refine stage (its own decoder's
+  variables), composes to the full model's refined pose, and is timed as a fifth stage."""
+  cfg = presets.get_config("smoke")
+  model_cfg = dataclasses.replace(cfg.model, decoder=dataclasses.replace(cfg.model.decoder,
+                                                                         refine=True))
+  model = models.build_model(model_cfg)
+  images, K, cam_to_ego = (jnp.asarray(x) for x in benchmark.model_inputs(cfg.data, 2))
+  variables = jax.jit(lambda k: model.init(k, images, K, cam_to_ego, train=False))(
+      jax.random.key(0))
+  composition = benchmark.check_stage_composition(model, model_cfg, variables, images, K,
+                                                  cam_to_ego)
+  chain = composition.pop("chain")
+  assert all(r["ok"] for r in composition.values()), composition
+  assert list(chain) == ["encoder", "lift_splat", "correlation", "decoder", "refine"]
+  assert set(chain["refine"][0][0]["params"]) == {"refine_decoder"}
+  # The refined pose is not the first decoder's (else the check above could not tell them apart).
+  first, refined = chain["decoder"][1], chain["refine"][1]
+  assert float(jnp.abs(first["xy"] - refined["xy"]).max()) > 1e-6
+  rows = benchmark.bench_stages(chain, benchmark.model_stages(model_cfg, cfg.data.image_hw),
+                                budget_s=0.01)
+  assert [r["variant"] for r in rows] == list(chain)
+  assert all(r["median_s"] > 0 and r["flops"] > 0 for r in rows)
 
 
 def test_unknown_section_is_an_error():

@@ -15,8 +15,9 @@ are the inputs and outputs of the function, each touched once.
 Kernel variants (lift-splat `LSSConfig.splat`, correlation `impl=`) are parity-checked against the
 NumPy twins in `bevodom_jax/reference/` before they are timed; a variant that fails is reported and
 not timed. Model stages are `BEVOdom`'s own stage methods (encode, to_bev, correlate, decode,
-which its `__call__` composes) on their parts of the model's variables, and their composition is
-checked against the full model (`check_stage_composition`).
+and refine where `model.decoder.refine` is set, which its `__call__` composes) on their parts of
+the model's variables, and their composition is checked against the full model
+(`check_stage_composition`).
 """
 
 from __future__ import annotations
@@ -507,7 +508,7 @@ def fastest_variant(rows: list[dict], kernel: str, mode: str = "fwd+bwd",
 
 # Benchmark stage -> the `BEVOdom` stage method it runs (`BEVOdom.__call__` composes them).
 MODEL_STAGES = {"encoder": "encode", "lift_splat": "to_bev", "correlation": "correlate",
-                "decoder": "decode"}
+                "decoder": "decode", "refine": "refine"}
 
 
 def stage_variables(variables, stage: str) -> dict:
@@ -524,10 +525,12 @@ def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *
   the full model's variables; {} for the correlation):
     encoder(v, frames f32[2B, H, W, 3], K2, cam_to_ego2) -> (depth_probs f32[2B, h, w, D],
       context f32[2B, h, w, C]): the image network and the depth distribution
-    lift_splat(v, depth_probs, context, K2, cam_to_ego2) -> bev f32[2B, X', Y', C]: lift-splat,
-      the optional BEV conv + norm and feature normalisation
+    lift_splat(v, depth_probs, context, K2, cam_to_ego2) -> (bev f32[2B, X', Y', C], occupied
+      f32[2B, X', Y', 1]): lift-splat, the optional BEV conv + norm and feature normalisation
     correlation(v, bev) -> corr f32[B, X, Y, K] (after the optional / C), form `corr_impl`
     decoder(v, corr) -> pose
+    refine(v, bev, occupied, pose) -> the refined pose (only with `model.decoder.refine`: frame
+      t+1's maps resampled under `pose`, the second correlation and decoder)
   """
   model = models.build_model(model_cfg)
   image_hw = tuple(image_hw)
@@ -536,9 +539,8 @@ def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *
     return model.apply(variables, frames, K2, cam_to_ego2, train=False, method="encode")
 
   def lift_splat(variables, depth_probs, context, K2, cam_to_ego2):
-    bev, _ = model.apply(variables, depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,
-                         train=False, method="to_bev")
-    return bev
+    return model.apply(variables, depth_probs, context, K2, cam_to_ego2, image_hw=image_hw,
+                       train=False, method="to_bev")
 
   def correlation(variables, bev):
     corr, _ = model.apply(variables, bev, impl=corr_impl, method="correlate")
@@ -547,8 +549,14 @@ def model_stages(model_cfg: config_lib.ModelConfig, image_hw: tuple[int, int], *
   def decoder(variables, corr):
     return model.apply(variables, corr, train=False, method="decode")
 
-  return {"encoder": encoder, "lift_splat": lift_splat, "correlation": correlation,
-          "decoder": decoder}
+  def refine(variables, bev, occupied, pose):
+    return model.apply(variables, bev, occupied, pose, train=False, method="refine")
+
+  stages = {"encoder": encoder, "lift_splat": lift_splat, "correlation": correlation,
+            "decoder": decoder}
+  if model_cfg.decoder.refine:
+    stages["refine"] = refine
+  return stages
 
 
 def model_inputs(data_cfg: config_lib.DataConfig, pairs: int, *, seed: int = 0):
@@ -586,9 +594,11 @@ def run_stages(stages, variables, images, K, cam_to_ego):
     return chain[name][1]
 
   probs, context = run("encoder", frames, K2, cam_to_ego2)
-  bev = run("lift_splat", probs, context, K2, cam_to_ego2)
+  bev, occupied = run("lift_splat", probs, context, K2, cam_to_ego2)
   corr = run("correlation", bev)
-  run("decoder", corr)
+  pose = run("decoder", corr)
+  if "refine" in stages:
+    run("refine", bev, occupied, pose)
   return chain
 
 
@@ -609,8 +619,9 @@ def check_stage_composition(model, model_cfg, variables, images, K, cam_to_ego, 
   for impl in (None,) + tuple(correlation_lib.IMPLS):
     chain = run_stages(model_stages(model_cfg, tuple(images.shape[2:4]), corr_impl=impl),
                        variables, images, K, cam_to_ego)
-    got = {"bev": chain["lift_splat"][1], "corr": chain["correlation"][1],
-           "xy": chain["decoder"][1]["xy"], "cossin": chain["decoder"][1]["cossin"]}
+    pose = chain["refine" if "refine" in chain else "decoder"][1]
+    got = {"bev": chain["lift_splat"][1][0], "corr": chain["correlation"][1],
+           "xy": pose["xy"], "cossin": pose["cossin"]}
     errs = {k: float(np.max(np.abs(np.asarray(got[k], np.float64) - want[k]))) for k in want}
     scale = {k: max(1.0, float(np.max(np.abs(want[k])))) for k in want}
     ok = all(errs[k] <= atol + rtol * scale[k] for k in want)
@@ -625,7 +636,7 @@ def bench_stages(chain: dict, stages: dict, *, budget_s: float,
   """Times each stage on the inputs the chain fed it (`taken_branch`: see `compile_aot`; only the
   lift_splat stage holds the splat). A stage's variables are its arguments (their bytes count)."""
   rows = []
-  for name in MODEL_STAGES:
+  for name in [n for n in MODEL_STAGES if n in stages]:
     inputs, _ = chain[name]
     rows.append(dict(benchmark_fn(f"stage {name}", stages[name], inputs, budget_s=budget_s,
                                   taken_branch=taken_branch and name == "lift_splat"),
