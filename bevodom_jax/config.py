@@ -239,6 +239,12 @@ class DecoderConfig:
   # False: one pass (paper).
   refine: bool = False
   refine_max_dist_m: float = 1.0  # the residual's translation = tanh(.) * this
+  # BEV-ODOM2's form of dense supervision (DESIGN.md, "Dense correlation supervision"): a small
+  # conv head on the correlation volume regresses every crop cell's shift (cells; aux "flow"),
+  # trained by `loss.flow_head_weight` x its end-point error. Convs 3x3 of these widths (norm +
+  # LeakyReLU), then a 1x1 to (dx, dy). Its own weights ("flow_head"); the pose does not read it.
+  flow_head: bool = False
+  flow_head_channels: tuple[int, ...] = (32, 32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,6 +278,10 @@ class LossConfig:
   # Linear ramp of the flow weight to `flow_weight_end` over `flow_anneal_steps` (0: constant).
   flow_weight_end: float = 0.0
   flow_anneal_steps: int = 0
+  # BEV-ODOM2's form (needs model.decoder.flow_head): weight of the mean end-point error (cells)
+  # of the regressed flow against the same GT shifts, over the same cells as the loss above
+  # (BEV-ODOM2: 0.1, every cell). 0: off.
+  flow_head_weight: float = 0.0
   # With model.decoder.refine: weight of the same pose loss on the first estimate T1 (the final
   # T1 R always has weight 1). Without it the first decoder learns only through the final pose.
   refine_first_weight: float = 1.0

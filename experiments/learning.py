@@ -52,6 +52,11 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "batchnorm": ("model.norm=batch",),
     "pairs-both": ("data.pair_direction=both",),
     "flow-fit": ("model.decoder.readout=flow_fit",),
+    # BEV-ODOM2's dense supervision instead of the cross-entropy on the correlation: a flow head
+    # regressing every cell's shift, EPE at its weight 0.1; and the two together.
+    "flow-head": ("loss.flow_weight=0", "model.decoder.flow_head=true",
+                  "loss.flow_head_weight=0.1"),
+    "flow-head-ce": ("model.decoder.flow_head=true", "loss.flow_head_weight=0.1"),
     "mlp": ("model.decoder.readout=mlp",),
     # The from-scratch prototype of issue 10 on top of the compact preset: conv stem, 32 log-spaced
     # depth bins over 2-40 m, no prior, pose loss only, uniform pairs up to 6 frames apart,

@@ -1,4 +1,5 @@
-"""Dense correlation supervision: GT flow and loss vs their loop twins (under jit), and physics."""
+"""Dense correlation supervision: GT flow and losses (the correlation's cross-entropy and the flow
+head's EPE) vs their loop twins (under jit), physics, and the flow head in the train step."""
 
 import dataclasses
 import functools
@@ -8,12 +9,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import _train_testlib as lib
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation
 from bevodom_jax import lss as lss_lib
 from bevodom_jax import poses
 from bevodom_jax.reference import losses as ref_losses
 from bevodom_jax.train import losses
+from bevodom_jax.train import sharding
+from bevodom_jax.train import step as train_lib
+
+fast_compiles = pytest.fixture(scope="module")(lib.fast_compiles_fixture)
 
 LSS = dataclasses.replace(config_lib.LSSConfig(), crop_x0=64, crop_y0=32, crop_shape=(12, 20))
 
@@ -109,3 +115,54 @@ def test_flow_weight_schedule():
 def test_train_loss_alias():
   cfg = config_lib.apply_overrides(config_lib.Config(), ["train.loss.flow_weight=0.5"])
   assert cfg.loss.flow_weight == 0.5
+
+
+def test_flow_head_loss_matches_reference_under_jit():
+  rng = np.random.default_rng(2)
+  r = 3
+  rel = np.array([[1.5, 0.3, 0.04], [2.9, -0.2, 0.2]], np.float32)  # the second leaves the window
+  valid = (rng.uniform(size=(2, *LSS.crop_shape, (2 * r + 1) ** 2)) > 0.1).astype(np.float32)
+  pred = rng.normal(scale=2.0, size=(2, *LSS.crop_shape, 2)).astype(np.float32)
+  fn = jax.jit(functools.partial(losses.flow_head_loss, lss_cfg=LSS, max_shift=r))
+  loss, terms = fn(pred, valid, rel)
+  flow = ref_losses.flow_targets(rel, LSS.grid_min_m, LSS.cell_m, LSS.crop_x0, LSS.crop_y0,
+                                 LSS.crop_shape)
+  want, want_terms = ref_losses.flow_head_loss(pred, valid, flow, r)
+  assert 0.0 < want_terms["flow_cells"] < 1.0  # both masks at work
+  assert float(loss) == pytest.approx(want, rel=1e-5)
+  for key, value in want_terms.items():
+    assert float(terms[key]) == pytest.approx(value, rel=1e-5), key
+  # The GT itself scores ~0, and the GT moved by (0.6, 0.8) cells scores 1 cell.
+  exact = losses.flow_targets(jnp.asarray(rel), LSS)
+  assert float(fn(exact, valid, rel)[0]) < 1e-4
+  assert float(fn(exact + jnp.array([0.6, 0.8]), valid, rel)[0]) == pytest.approx(1.0, rel=1e-4)
+
+
+def test_train_step_trains_the_flow_head(fast_compiles):
+  """model.decoder.flow_head adds aux "flow" [B, X, Y, 2]; loss.flow_head_weight adds its EPE to
+  the loss and moves the head; without the head the weight is refused with a clear error."""
+  mesh = sharding.make_mesh(config_lib.MeshConfig(num_devices=1))
+  # 0.8 m depth bins (one cell): with the smoke network's 2 m bins no crop cell has features
+  # at every shift of its window, so no cell would be supervised.
+  cfg = lib.test_config("model.decoder.flow_head=true", "loss.flow_head_weight=0.1",
+                        "train.batch_size=2", "model.lss.depth_step_m=0.8")
+  state = train_lib.create_train_state(cfg, mesh, train_lib.init_rngs(0)[0])
+  before = lib.host_tree(state).params["flow_head"]
+  step = train_lib.make_train_step(cfg, mesh)
+  rng = sharding.put_replicated(train_lib.init_rngs(0)[1], mesh)
+  host_batch = lib.synthetic_batch(cfg, 0)
+  host_batch["rel_3dof"] = np.array([[-0.8, 0.0, 0.01], [-1.2, 0.1, -0.02]], np.float32)
+  batch = sharding.host_to_global(host_batch, mesh, cfg.train.batch_size)
+  state, metrics = step(state, batch, rng)
+  assert bool(metrics["finite"])
+  assert float(metrics["flow_head_epe_cells"]) > 0 and float(metrics["flow_cells"]) > 0
+  pose_only = float(metrics["trans_l1"]) + cfg.loss.rotation_weight * float(metrics["rot_l1"])
+  assert float(metrics["loss"]) == pytest.approx(
+      pose_only + 0.1 * float(metrics["flow_head_epe_cells"]), rel=1e-4)
+  after = lib.host_tree(state).params["flow_head"]
+  moved = jax.tree.map(lambda a, b: float(np.max(np.abs(a - b))), before, after)
+  assert min(jax.tree.leaves(moved)) > 0
+  bad = lib.test_config("loss.flow_head_weight=0.1", "train.batch_size=2")
+  bad_state = train_lib.create_train_state(bad, mesh, train_lib.init_rngs(0)[0])
+  with pytest.raises(ValueError, match="needs model.decoder.flow_head=true"):
+    train_lib.make_train_step(bad, mesh)(bad_state, batch, rng)

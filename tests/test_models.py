@@ -335,20 +335,25 @@ def _staged_forward(model, variables, images, K, cam_to_ego):
   pose = first_pose = run("decode", corr, train=False)
   if model.cfg.decoder.refine:
     pose = run("refine", bev, occupied, first_pose, train=False)
-  return pose, {"bev": bev, "corr": corr, "corr_valid": corr_valid, "first_pose": first_pose}
+  out = {"bev": bev, "corr": corr, "corr_valid": corr_valid, "first_pose": first_pose}
+  if model.cfg.decoder.flow_head:
+    out["flow"] = run("flow", corr, train=False)
+  return pose, out
 
 
-@pytest.mark.parametrize("preset", ["smoke", "cpu", "cpu+refine"])
+@pytest.mark.parametrize("preset", ["smoke", "cpu", "cpu+refine", "cpu+flow_head"])
 def test_stage_methods_compose_to_the_model(preset, smoke):
-  """`__call__` is the composition of encode / to_bev / correlate / decode [/ refine] (what the
-  benchmark times), for both encoder families; the stages' variables partition the model's."""
+  """`__call__` is the composition of encode / to_bev / correlate / decode [/ flow] [/ refine]
+  (what the benchmark times), for both encoder families; the stages' variables partition the
+  model's."""
   if preset == "smoke":
     _, model, variables, (images, K, cam_to_ego, _) = smoke
   else:  # the compact encoder with a BEV conv + GroupNorm, at a smaller input
     model_cfg = kitti_configs.get_config("cpu").model
-    if preset == "cpu+refine":
+    if preset != "cpu":
+      option = {"cpu+refine": "refine", "cpu+flow_head": "flow_head"}[preset]
       model_cfg = dataclasses.replace(model_cfg, decoder=dataclasses.replace(model_cfg.decoder,
-                                                                             refine=True))
+                                                                             **{option: True}))
     model = models.build_model(model_cfg)
     assert model.cfg.encoder.backbone == "compact" and model.cfg.correlation.bev_conv_channels
     K, cam_to_ego = _camera(2, (64, 192))
@@ -368,14 +373,16 @@ def test_stage_methods_compose_to_the_model(preset, smoke):
   np.testing.assert_allclose(np.asarray(staged["bev"]),
                              np.asarray(aux["bev"]).reshape(staged["bev"].shape), rtol=1e-5,
                              atol=1e-6)
-  for key in ("corr", "corr_valid"):
-    np.testing.assert_allclose(np.asarray(staged[key]), np.asarray(aux[key]), rtol=1e-5,
-                               atol=1e-6)
+  for key in ("corr", "corr_valid", "flow"):
+    if key in aux or key in staged:
+      np.testing.assert_allclose(np.asarray(staged[key]), np.asarray(aux[key]), rtol=1e-5,
+                                 atol=1e-6)
   for key in ("xy", "cossin"):
     for got, want in ((staged_pose, pose), (staged["first_pose"], aux["first_pose"])):
       np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), rtol=1e-5,
                                  atol=1e-6)
   assert ("refine_decoder" in variables["params"]) == (preset == "cpu+refine")
+  assert ("flow_head" in variables["params"]) == ("flow" in aux) == (preset == "cpu+flow_head")
 
 
 @pytest.mark.slow

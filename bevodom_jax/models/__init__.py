@@ -16,7 +16,8 @@ from bevodom_jax.models.bevodom import (STAGES, BEVEncoder, BEVOdom, ImageEncode
 from bevodom_jax.models.depth_net import (ASPP, CameraSE, DeformableConv, DepthNet, camera_vector,
                                           deform_conv)
 from bevodom_jax.models.fpn import SecondFPN
-from bevodom_jax.models.pose_decoder import PoseDecoder, pose_matrix, postprocess_heads
+from bevodom_jax.models.pose_decoder import (FlowHead, PoseDecoder, pose_matrix,
+                                             postprocess_heads)
 from bevodom_jax.models.resnet import BasicBlock, Bottleneck, ResNet, stage_channels
 
 
@@ -33,7 +34,7 @@ def build_model(model_cfg: config_lib.ModelConfig, *, bn_axis_name: str | None =
 
 __all__ = [
     "ASPP", "BEVEncoder", "BEVOdom", "BasicBlock", "Bottleneck", "CameraSE", "DeformableConv",
-    "DepthNet", "ImageEncoder", "PoseDecoder", "ResNet", "STAGES", "SecondFPN", "build_model",
-    "camera_vector", "compute_dtype", "correlate_pairs", "deform_conv", "pose_matrix",
-    "postprocess_heads", "stage_channels", "stage_variables",
+    "DepthNet", "FlowHead", "ImageEncoder", "PoseDecoder", "ResNet", "STAGES", "SecondFPN",
+    "build_model", "camera_vector", "compute_dtype", "correlate_pairs", "deform_conv",
+    "pose_matrix", "postprocess_heads", "stage_channels", "stage_variables",
 ]

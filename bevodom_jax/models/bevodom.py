@@ -40,7 +40,7 @@ from bevodom_jax.models import flow_fit
 from bevodom_jax.models import refine as refine_lib
 from bevodom_jax.models.depth_net import DepthNet
 from bevodom_jax.models.fpn import SecondFPN
-from bevodom_jax.models.pose_decoder import PoseDecoder
+from bevodom_jax.models.pose_decoder import FlowHead, PoseDecoder
 from bevodom_jax.models.resnet import ResNet, conv, norm_layer
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -56,6 +56,7 @@ STAGE_MODULES = {
     "to_bev": ("bev_conv", "bev_norm"),
     "correlate": (),
     "decode": ("decoder",),
+    "flow": ("flow_head",),
     "refine": ("refine_decoder",),
 }
 STAGES = tuple(STAGE_MODULES)
@@ -287,7 +288,8 @@ class BEVOdom(nn.Module):
        "bev" f32[B, 2, X + 2 halo, Y + 2 halo, C] (crop + halo, after the optional BEV conv and
        feature normalisation), "corr" f32[B, X, Y, K] (after the optional / C), "corr_valid"
        f32[B, X, Y, K] (1 where both cells of the shift pooled frustum points), "first_pose"
-       (the first estimate T1 of `decode`; the pose itself without model.decoder.refine).
+       (the first estimate T1 of `decode`; the pose itself without model.decoder.refine);
+       with model.decoder.flow_head also "flow" f32[B, X, Y, 2] (regressed shift per cell, cells).
   Training needs `mutable=["batch_stats"]` and, with ASPP dropout, `rngs={"dropout": key}`.
   `bn_axis_name`: mesh axis every BatchNorm reduces its statistics over (the shard_map train step;
   None under plain jit, where BN already sees the global batch).
@@ -299,10 +301,11 @@ class BEVOdom(nn.Module):
     to_bev(depth_probs, context, K2, cam_to_ego2, *, image_hw, train) -> (bev, occupied)
     correlate(bev, occupied=None, *, impl=None) -> (corr, corr_valid or None)
     decode(corr, corr_valid=None, *, train) -> pose
+    flow(corr, *, train) -> flow f32[B, X, Y, 2]     (only with model.decoder.flow_head)
     refine(bev, occupied, pose, *, train) -> pose   (only with model.decoder.refine)
   The stages' submodules share this module's scope, so the variable tree is flat: backbone, neck,
   depth_net (ResNet family) or encoder (compact), bev_conv, bev_norm (with a BEV conv), decoder,
-  refine_decoder (with refine).
+  flow_head (with flow_head), refine_decoder (with refine).
   """
 
   cfg: config_lib.ModelConfig
@@ -319,6 +322,9 @@ class BEVOdom(nn.Module):
       raise ValueError(f"model.decoder.readout: expected one of {READOUTS}, got {dec.readout!r}")
     if dec.refine and dec.readout != "mlp":
       raise ValueError(f"model.decoder.refine needs readout 'mlp', got {dec.readout!r}")
+    if dec.flow_head:
+      self.flow_head = FlowHead(dec.flow_head_channels, dtype=compute_dtype(self.cfg.dtype),
+                                bn_axis_name=self.bn_axis_name, norm=self.cfg.norm)
     if dec.readout == "flow_fit":
       return  # no parameters
     decoder = lambda max_dist_m: PoseDecoder(
@@ -363,6 +369,11 @@ class BEVOdom(nn.Module):
                                     robust_iters=dec.flow_fit_robust_iters,
                                     local=dec.flow_fit_local)
     return self.decoder(corr, corr_valid, train=train)
+
+  def flow(self, corr: jax.Array, *, train: bool) -> jax.Array:
+    """corr f32[B, X, Y, K] -> the regressed shift of every crop cell f32[B, X, Y, 2] (cells;
+    only with model.decoder.flow_head; `FlowHead`)."""
+    return self.flow_head(corr, train=train)
 
   def refine(self, bev: jax.Array, occupied: jax.Array, pose: dict, *, train: bool) -> dict:
     """bev f32[2B, X', Y', C], occupied f32[2B, X', Y', 1] (row 2b + t), pose (T1, from
@@ -411,4 +422,6 @@ class BEVOdom(nn.Module):
         "corr_valid": corr_valid,
         "first_pose": first_pose,  # T1 (the pose itself without refinement)
     }
+    if self.cfg.decoder.flow_head:
+      aux["flow"] = self.flow(corr, train=train)
     return pose, aux

@@ -132,3 +132,34 @@ class PoseDecoder(nn.Module):
                     bias_init=lambda key, shape, dtype: jnp.array([1.0, 0.0], dtype))
       heads[head] = nn.Dense(2, dtype=self.dtype, name=f"{head}_fc2", **init)(h)
     return postprocess_heads(heads["trans"], heads["rot"], self.max_dist_m)
+
+
+class FlowHead(nn.Module):
+  """BEV-ODOM2's flow regression, small: `__call__(corr f32[B, X, Y, K], *, train) -> f32[B, X,
+  Y, 2]`, every crop cell's shift (dx, dy) in cells, in `train.losses.flow_targets`' convention.
+
+  Convs 3x3 (zero padding) of `channels`, each + norm + LeakyReLU(0.01), then a 1x1 conv to 2.
+  BEV-ODOM2 regresses it with a U-Net whose last feature also feeds the pose head
+  (docs/reference.md §5.3a); here it is a side branch on the same correlation: it shapes the BEV
+  features through the correlation, and the pose does not read it (an inference that returns
+  only the pose compiles it away).
+  """
+
+  channels: Sequence[int] = (32, 32)
+  dtype: Any = jnp.float32
+  bn_axis_name: str | None = None
+  norm: str = "batch"
+
+  @nn.compact
+  def __call__(self, corr: jax.Array, *, train: bool) -> jax.Array:
+    if corr.ndim != 4:
+      raise ValueError(f"FlowHead: expected corr f32[B, X, Y, K], got shape {corr.shape}")
+    x = corr.astype(self.dtype)
+    for index, features in enumerate(self.channels):
+      x = nn.Conv(features, (3, 3), padding="SAME", use_bias=False, dtype=self.dtype,
+                  name=f"conv{index}")(x)
+      x = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
+                     name=f"norm{index}")(x)
+      x = nn.leaky_relu(x, 0.01)
+    flow = nn.Conv(2, (1, 1), dtype=self.dtype, name="out")(x)
+    return flow.astype(jnp.float32)

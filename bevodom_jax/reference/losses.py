@@ -83,6 +83,19 @@ def flow_targets(rel_3dof, grid_min, cell, crop_x0, crop_y0, crop_shape):
   return out
 
 
+def _supervised_weights(fx: float, fy: float, valid_cell, r: int):
+  """The bilinear weights of shift (fx, fy) over the (2r + 1)^2 shifts (dx outer, dy inner), or
+  None when the cell is not supervised: the shift leaves the window, or a shift with weight is
+  not valid in `valid_cell` [(2r + 1)^2]."""
+  if abs(fx) > r or abs(fy) > r:
+    return None
+  weights = [max(0.0, 1 - abs(fx - dx)) * max(0.0, 1 - abs(fy - dy))
+             for dx in range(-r, r + 1) for dy in range(-r, r + 1)]
+  if sum(w * valid_cell[k] for k, w in enumerate(weights)) < 1 - 1e-4:
+    return None
+  return weights
+
+
 def correlation_flow_loss(corr, corr_valid, flow, max_shift, temperature, epe_weight):
   """Masked mean over cells of CE(softmax(corr / T), bilinear target) + epe_weight * EPE of the
   soft-argmax; returns (loss, {"flow_ce", "flow_epe_cells", "flow_cells"})."""
@@ -98,10 +111,8 @@ def correlation_flow_loss(corr, corr_valid, flow, max_shift, temperature, epe_we
     for i in range(num_x):
       for j in range(num_y):
         fx, fy = flow[b, i, j]
-        if abs(fx) > r or abs(fy) > r:
-          continue
-        weights = [max(0.0, 1 - abs(fx - dx)) * max(0.0, 1 - abs(fy - dy)) for dx, dy in shifts]
-        if sum(w * corr_valid[b, i, j, k] for k, w in enumerate(weights)) < 1 - 1e-4:
+        weights = _supervised_weights(fx, fy, corr_valid[b, i, j], r)
+        if weights is None:
           continue
         logits = [corr[b, i, j, k] / temperature for k in range(len(shifts))]
         top = max(logits)
@@ -116,6 +127,27 @@ def correlation_flow_loss(corr, corr_valid, flow, max_shift, temperature, epe_we
   ce, epe = ce_sum / count, epe_sum / count
   return ce + epe_weight * epe, {"flow_ce": ce, "flow_epe_cells": epe,
                                  "flow_cells": cells / (batch * num_x * num_y)}
+
+
+def flow_head_loss(flow_pred, corr_valid, flow, max_shift):
+  """Mean over the cells `correlation_flow_loss` supervises (GT shift inside the window, every
+  shift with bilinear weight valid) of the Euclidean distance between predicted and GT shift;
+  returns (loss, {"flow_head_epe_cells", "flow_cells"})."""
+  flow_pred = np.asarray(flow_pred, np.float64)
+  corr_valid = np.asarray(corr_valid, np.float64)
+  flow = np.asarray(flow, np.float64)
+  batch, num_x, num_y, _ = flow.shape
+  total, cells = 0.0, 0
+  for b in range(batch):
+    for i in range(num_x):
+      for j in range(num_y):
+        fx, fy = flow[b, i, j]
+        if _supervised_weights(fx, fy, corr_valid[b, i, j], max_shift) is None:
+          continue
+        total += math.hypot(flow_pred[b, i, j, 0] - fx, flow_pred[b, i, j, 1] - fy)
+        cells += 1
+  loss = total / max(cells, 1)
+  return loss, {"flow_head_epe_cells": loss, "flow_cells": cells / (batch * num_x * num_y)}
 
 
 def flow_fit_pose(corr, corr_valid, centres_xy, cell_m: float, max_shift: int,

@@ -133,6 +133,18 @@ def flow_weight_at(step: jax.Array, loss_cfg: config_lib.LossConfig) -> jax.Arra
   return loss_cfg.flow_weight + (loss_cfg.flow_weight_end - loss_cfg.flow_weight) * frac
 
 
+def _supervised_cells(corr_valid: jax.Array, rel_3dof: jax.Array, lss_cfg: config_lib.LSSConfig,
+                      r: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """(GT flow f32[B, X, Y, 2], its bilinear target f32[B, X, Y, K], mask f32[B, X, Y]): a cell is
+  supervised when its GT shift lies inside the window and every shift with bilinear weight is
+  valid (both cells hold frustum points)."""
+  flow = flow_targets(rel_3dof, lss_cfg)
+  target = flow_soft_target(flow, r)
+  inside = jnp.all(jnp.abs(flow) <= r, axis=-1)
+  covered = jnp.sum(target * corr_valid, axis=-1) >= 1.0 - 1e-4
+  return flow, target, (inside & covered).astype(jnp.float32)
+
+
 def correlation_flow_loss(corr: jax.Array, corr_valid: jax.Array, rel_3dof: jax.Array,
                           lss_cfg: config_lib.LSSConfig, max_shift: int,
                           loss_cfg: config_lib.LossConfig) -> tuple[jax.Array, dict]:
@@ -149,14 +161,10 @@ def correlation_flow_loss(corr: jax.Array, corr_valid: jax.Array, rel_3dof: jax.
     "flow_cells" (fraction of cells supervised).
   """
   r = max_shift
-  flow = flow_targets(rel_3dof, lss_cfg)  # [B, X, Y, 2]
-  if corr.shape[1:3] != flow.shape[1:3] or corr.shape[-1] != (2 * r + 1) ** 2:
+  if corr.shape[1:3] != tuple(lss_cfg.crop_shape) or corr.shape[-1] != (2 * r + 1) ** 2:
     raise ValueError(f"correlation_flow_loss: corr {corr.shape} does not match the crop "
                      f"{lss_cfg.crop_shape} and r = {r}")
-  target = flow_soft_target(flow, r)  # [B, X, Y, K]
-  inside = jnp.all(jnp.abs(flow) <= r, axis=-1)
-  covered = jnp.sum(target * corr_valid, axis=-1) >= 1.0 - 1e-4
-  mask = (inside & covered).astype(jnp.float32)  # [B, X, Y]
+  flow, target, mask = _supervised_cells(corr_valid, rel_3dof, lss_cfg, r)
   log_p = jax.nn.log_softmax(corr.astype(jnp.float32) / loss_cfg.flow_temperature, axis=-1)
   ce = -jnp.sum(target * log_p, axis=-1)  # [B, X, Y]
   shifts = jnp.arange(-r, r + 1, dtype=jnp.float32)
@@ -173,3 +181,26 @@ def correlation_flow_loss(corr: jax.Array, corr_valid: jax.Array, rel_3dof: jax.
   loss = ce_mean + loss_cfg.flow_epe_weight * epe_mean
   terms = {"flow_ce": ce_mean, "flow_epe_cells": epe_mean, "flow_cells": jnp.mean(mask)}
   return loss, terms
+
+
+def flow_head_loss(flow_pred: jax.Array, corr_valid: jax.Array, rel_3dof: jax.Array,
+                   lss_cfg: config_lib.LSSConfig, max_shift: int) -> tuple[jax.Array, dict]:
+  """BEV-ODOM2's dense loss: mean end-point error (cells) of the regressed flow.
+
+  Args:
+    flow_pred: f32[B, X, Y, 2] the flow head's (dx, dy) per crop cell (aux "flow").
+    corr_valid: f32[B, X, Y, K] (aux "corr_valid"); rel_3dof: f32[B, 3] GT motion.
+  Returns:
+    (loss, terms): loss = mean over the cells that `correlation_flow_loss` supervises of
+    |flow_pred - GT| (L2 per cell; BEV-ODOM2 takes every cell: here a cell whose content left
+    the window or the frustum has no evidence in the correlation). Terms "flow_head_epe_cells",
+    "flow_cells".
+  """
+  r = max_shift
+  if flow_pred.shape[1:] != (*lss_cfg.crop_shape, 2):
+    raise ValueError(f"flow_head_loss: flow {flow_pred.shape} does not match the crop "
+                     f"{lss_cfg.crop_shape} (expected [B, X, Y, 2])")
+  flow, _, mask = _supervised_cells(corr_valid, rel_3dof, lss_cfg, r)
+  epe = jnp.sqrt(jnp.sum((flow_pred.astype(jnp.float32) - flow) ** 2, axis=-1) + 1e-12)
+  loss = jnp.sum(epe * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+  return loss, {"flow_head_epe_cells": loss, "flow_cells": jnp.mean(mask)}

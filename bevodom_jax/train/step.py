@@ -262,6 +262,14 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model, tx, lo
       flow_weight = losses.flow_weight_at(state.step, loss_cfg)
       loss = loss + flow_weight * flow_loss
       terms = dict(terms, **flow_terms, flow_weight=flow_weight)
+    if loss_cfg.flow_head_weight:
+      if "flow" not in aux:
+        raise ValueError("loss.flow_head_weight > 0 needs model.decoder.flow_head=true")
+      head_loss, head_terms = losses.flow_head_loss(
+          aux["flow"], aux["corr_valid"], batch["rel_3dof"], model.cfg.lss,
+          model.cfg.correlation.max_shift)
+      loss = loss + loss_cfg.flow_head_weight * head_loss
+      terms = dict(terms, **head_terms)
     return loss, (terms, new_vars.get("batch_stats", {}))
 
   params = state.params
