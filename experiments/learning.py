@@ -51,7 +51,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "flow-l2": ("model.correlation.feature_norm=l2", "model.correlation.normalize=false"),
     "batchnorm": ("model.norm=batch",),
     "pairs-both": ("data.pair_direction=both",),
-    "flow-fit": ("model.decoder.readout=flow_fit",),
+    "flow-fit": ("model.decoder.readout=flow_fit", "model.decoder.refine=false"),
     # BEV-ODOM2's dense supervision instead of the cross-entropy on the correlation: a flow head
     # regressing every cell's shift, EPE at its weight 0.1; and the two together.
     "flow-head": ("loss.flow_weight=0", "model.decoder.flow_head=true",

@@ -96,7 +96,7 @@ def test_flow_fit_gradient_reaches_the_correlation():
 def test_readout_flow_fit_model_has_no_decoder_params():
   cfg = presets.get_config("cpu")
   model_cfg = dataclasses.replace(
-      cfg.model, decoder=dataclasses.replace(cfg.model.decoder, readout="flow_fit"))
+      cfg.model, decoder=dataclasses.replace(cfg.model.decoder, readout="flow_fit", refine=False))
   model = bevodom.BEVOdom(model_cfg)
   h, w = cfg.data.image_hw
   images = jax.ShapeDtypeStruct((2, 2, h, w, 3), jnp.float32)

@@ -341,19 +341,20 @@ def _staged_forward(model, variables, images, K, cam_to_ego):
   return pose, out
 
 
-@pytest.mark.parametrize("preset", ["smoke", "cpu", "cpu+refine", "cpu+flow_head"])
+@pytest.mark.parametrize("preset", ["smoke", "cpu", "cpu-one-pass", "cpu+flow_head"])
 def test_stage_methods_compose_to_the_model(preset, smoke):
   """`__call__` is the composition of encode / to_bev / correlate / decode [/ flow] [/ refine]
   (what the benchmark times), for both encoder families; the stages' variables partition the
   model's."""
   if preset == "smoke":
     _, model, variables, (images, K, cam_to_ego, _) = smoke
-  else:  # the compact encoder with a BEV conv + GroupNorm, at a smaller input
+  else:  # the compact encoder with a BEV conv + GroupNorm (+ refinement), at a smaller input
     model_cfg = kitti_configs.get_config("cpu").model
+    assert model_cfg.decoder.refine
     if preset != "cpu":
-      option = {"cpu+refine": "refine", "cpu+flow_head": "flow_head"}[preset]
+      option = {"cpu-one-pass": {"refine": False}, "cpu+flow_head": {"flow_head": True}}[preset]
       model_cfg = dataclasses.replace(model_cfg, decoder=dataclasses.replace(model_cfg.decoder,
-                                                                             **{option: True}))
+                                                                             **option))
     model = models.build_model(model_cfg)
     assert model.cfg.encoder.backbone == "compact" and model.cfg.correlation.bev_conv_channels
     K, cam_to_ego = _camera(2, (64, 192))
@@ -381,7 +382,7 @@ def test_stage_methods_compose_to_the_model(preset, smoke):
     for got, want in ((staged_pose, pose), (staged["first_pose"], aux["first_pose"])):
       np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), rtol=1e-5,
                                  atol=1e-6)
-  assert ("refine_decoder" in variables["params"]) == (preset == "cpu+refine")
+  assert ("refine_decoder" in variables["params"]) == model.cfg.decoder.refine
   assert ("flow_head" in variables["params"]) == ("flow" in aux) == (preset == "cpu+flow_head")
 
 

@@ -129,13 +129,14 @@ def get_config(name: str = DEFAULT) -> config_lib.Config:
       # 3.95 %, D_scale 0.078 / 0.072 -> 0.077 / 0.060 (docs/learning/README.md, twelfth round).
       # `cpu` (1,000 steps) is not measured with it.
       data = _r(data, image_rows=(0.4, 1.0))
+    # Refinement (DESIGN.md deviation 23): frame t+1's BEV resampled under the first estimate,
+    # correlated again, a second decoder reads the residual. `cpu-long`: per-pair 0.120 / 0.104
+    # -> 0.085 / 0.075 m, RTE 1.28 / 3.09 %, D_scale 0.077 / 0.060 -> 0.049 / 0.039 (twelfth
+    # round). `cpu`, 1.22 x the step: D_scale 0.125 / 0.125 -> 0.082 / 0.089 on the default
+    # world, lower on the suburb and industrial worlds too (docs/learning/README.md, thirteenth
+    # and fourteenth rounds).
     model = _compact_model(m)
-    if name == "cpu-long":
-      # Refinement (DESIGN.md deviation 23): frame t+1's BEV resampled under the first estimate,
-      # correlated again, a second decoder reads the residual. 1.55 x the step; per-pair 0.120 /
-      # 0.104 -> 0.085 / 0.075 m, RTE 1.28 / 3.09 %, D_scale 0.077 / 0.060 -> 0.049 / 0.039
-      # (docs/learning/README.md, twelfth round). `cpu` is not measured with it.
-      model = _r(model, decoder=_r(model.decoder, refine=True))
+    model = _r(model, decoder=_r(model.decoder, refine=True))
     # Dense supervision of the correlation from the GT pose (DESIGN.md, "Learning on CPU").
     return _r(base, name=name, data=data, model=model,
               loss=_r(base.loss, flow_weight=1.0),
