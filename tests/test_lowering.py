@@ -143,14 +143,21 @@ def test_cpu_train_loss_and_gradients_match_xla_lowering():
   """The `cpu` preset's network at its real image size: loss, pose, correlation and every
   parameter gradient of "explicit" equal those of "xla" under jit (float rounding apart;
   gradients compared on the scale of the largest one, since some, e.g. the BEV norm's bias
-  before the per-map centring, are zero up to rounding)."""
+  before the per-map centring, are zero up to rounding).
+
+  One pass: the refinement's decoder is the same code as the first one, and its gradient is not
+  a lowering check at this tolerance: it resamples frame t+1 under the first estimate, and a
+  1e-6 relative change of the encoder's weights alone (one lowering) moved it by 7.7e-3, 58 x the
+  atol below (the first decoder's: 1e-5)."""
   from bevodom_jax import models
   from bevodom_jax.bench import benchmark as bench
   cfg = presets.get_config("cpu")
+  one_pass = dataclasses.replace(cfg.model, decoder=dataclasses.replace(cfg.model.decoder,
+                                                                        refine=False))
   images, K, cam_to_ego = (jnp.asarray(x) for x in bench.model_inputs(cfg.data, 2))
   results = {}
   for form in ("xla", "explicit"):
-    model = models.build_model(dataclasses.replace(cfg.model, lowering=form))
+    model = models.build_model(dataclasses.replace(one_pass, lowering=form))
     variables = jax.jit(lambda key: model.init(key, images, K, cam_to_ego, train=False))(
         jax.random.key(0))
     # Non-zero heads (the preset zero-initialises some), so that every path carries signal.
