@@ -13,8 +13,12 @@ stages (the model's own: image encoder + depth distribution, lift-splat + BEV co
 decoder, and the refinement where the preset has it), inference (frames/s), predict (`experiments.predict`'s per-frame path on synthetic
 KITTI-size PNGs: frames/s end to end incl. decode, and model only), train (pairs/s), scaling
 (train step vs `--batch` values and vs 1, 2, 4, .. `--devices`), memory (`--memory-config` train
-step at `--memory-batch`, shape-only compile), allocators (Linux CPU: the train step in
-subprocesses with the default allocator and with tcmalloc preloaded).
+step at `--memory-batch`, shape-only compile), allocators (Linux CPU: the train section in
+fresh processes with glibc's default malloc, with the tunables the `experiments` commands set
+(`bevodom_jax.allocator`) and with tcmalloc preloaded, in alternating turns).
+
+Like the other commands, this one re-executes itself with `bevodom_jax.allocator`'s glibc
+tunables (opt out: `BEVODOM_MALLOC=system`), so the in-process rows run with them.
 
 `--devices N` sets `--xla_force_host_platform_device_count=N` before JAX starts (on CPU the
 devices are simulated: the scaling shows the overhead only). The default run takes ~10 minutes
@@ -33,6 +37,11 @@ import os
 import subprocess
 import sys
 import tempfile
+
+from bevodom_jax import allocator  # noqa: E402  (sets XLA flags before JAX starts; no JAX import)
+
+if __name__ == "__main__":
+  allocator.reexec_with_tuned_malloc()  # glibc reads its malloc tunables at exec only
 
 # Neither imports JAX (it must start after `--devices` is set); bevodom_jax sets its XLA flags.
 from bevodom_jax import io_utils
@@ -83,15 +92,19 @@ def _set_device_count(devices: int) -> None:
   os.environ["XLA_FLAGS"] = " ".join(flags)
 
 
-def _allocator_runner(config: str, batch: int, budget_s: float, preload: str) -> dict:
-  """The train step alone in a fresh interpreter with LD_PRELOAD=preload; returns its row."""
+def _allocator_runner(config: str, batch: int, budget_s: float, env_changes: dict) -> dict:
+  """The train section alone in a fresh interpreter, its environment changed by `env_changes`
+  (None: unset); returns {"train": its rows, "allocator": what it ran with}."""
   cache = os.path.join(tempfile.gettempdir(), "bevodom_benchmark_jax_cache")
   with tempfile.TemporaryDirectory() as tmp:
     out = os.path.join(tmp, "train.json")
-    env = dict(os.environ, LD_PRELOAD=preload, JAX_COMPILATION_CACHE_DIR=cache,
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    if not preload:
-      env.pop("LD_PRELOAD")
+    for key, value in env_changes.items():
+      if value is None:
+        env.pop(key, None)
+      else:
+        env[key] = value
     cmd = [sys.executable, "-m", "experiments.benchmark", "--config", config, "--batch",
            str(batch), "--only", "train", "--budget", str(budget_s), "--json", out]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -99,9 +112,7 @@ def _allocator_runner(config: str, batch: int, budget_s: float, preload: str) ->
       return {"error": f"exit {done.returncode}: {done.stderr[-2000:]}"}
     with open(out) as f:
       result = json.load(f)
-  row = result["train"][0]
-  row["allocator"] = result["machine"]["allocator"]
-  return row
+  return {"train": result["train"], "allocator": result["machine"]["allocator"]}
 
 
 def main(argv=None) -> int:

@@ -25,7 +25,11 @@ from typing import Any, Sequence
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TF is only the input pipeline: no banners
 
-import bevodom_jax  # noqa: E402,F401  (sets XLA flags before JAX starts; see DESIGN.md)
+from bevodom_jax import allocator  # noqa: E402  (sets XLA flags before JAX starts; no JAX import)
+
+if __name__ == "__main__":
+  allocator.reexec_with_tuned_malloc()  # glibc reads its malloc tunables at exec only
+
 import jax  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
 
@@ -190,6 +194,7 @@ def run(args: argparse.Namespace, *, presets_module: Any = presets,
                                                                               "jax")))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
   distributed.initialize(cfg.mesh)  # before any JAX computation
+  print(f"malloc: {allocator.describe()}", file=sys.stderr)  # README "Benchmarks", allocator
 
   def prepare(cfg, overwrite=False):
     if convert is not None:

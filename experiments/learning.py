@@ -27,7 +27,11 @@ from typing import Any, Sequence
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-import bevodom_jax  # noqa: E402,F401  (XLA flags before JAX starts)
+from bevodom_jax import allocator  # noqa: E402  (sets XLA flags before JAX starts; no JAX import)
+
+if __name__ == "__main__":
+  allocator.reexec_with_tuned_malloc()  # glibc reads its malloc tunables at exec only
+
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -18,6 +18,11 @@ import os
 import sys
 from typing import Any, Sequence
 
+from bevodom_jax import allocator  # noqa: E402  (sets XLA flags before JAX starts; no JAX import)
+
+if __name__ == "__main__":
+  allocator.reexec_with_tuned_malloc()  # glibc reads its malloc tunables at exec only
+
 from experiments import kitti as runner  # noqa: E402  (sets the environment before JAX)
 
 from bevodom_jax import config as config_lib  # noqa: E402

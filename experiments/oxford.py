@@ -16,6 +16,11 @@ from __future__ import annotations
 import sys
 from typing import Sequence
 
+from bevodom_jax import allocator  # noqa: E402  (sets XLA flags before JAX starts; no JAX import)
+
+if __name__ == "__main__":
+  allocator.reexec_with_tuned_malloc()  # glibc reads its malloc tunables at exec only
+
 from experiments import kitti as runner  # noqa: E402  (sets the environment before JAX)
 
 from data_prep import oxford as reader  # noqa: E402

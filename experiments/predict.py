@@ -20,7 +20,11 @@ import sys
 import time
 from typing import Iterator, Sequence
 
-import bevodom_jax  # noqa: F401  (sets XLA flags before JAX starts; see DESIGN.md)
+from bevodom_jax import allocator  # noqa: E402  (sets XLA flags before JAX starts; no JAX import)
+
+if __name__ == "__main__":
+  allocator.reexec_with_tuned_malloc()  # glibc reads its malloc tunables at exec only
+
 import cv2
 import jax
 import numpy as np

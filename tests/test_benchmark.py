@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevodom_jax import correlation, lowering, lss, models
+from bevodom_jax import allocator, correlation, lowering, lss, models
 from bevodom_jax.bench import benchmark
 from experiments.configs import kitti as presets
 
@@ -137,9 +137,14 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
       bandwidth_bytes=2**20, memory_config="smoke", memory_batch=2, inference_batches=(1,))
   runner_calls = []
 
-  def fake_runner(config, batch, budget_s, preload):
-    runner_calls.append((config, batch, preload))
-    return {"median_s": 1.0 + len(runner_calls)}  # 2, 3, 4, 5 s
+  def fake_runner(config, batch, budget_s, env):
+    runner_calls.append((config, batch, env))
+    step = 1.0 + len(runner_calls)  # 2, 3, 4, 5, 6, 7 s; the baseline step takes 10 s more
+    return {"allocator": "fake", "train": [
+        {"name": f"train_step B={batch} devices=1 [explicit]", "batch": batch, "median_s": step,
+         "min_s": step - 0.5},
+        {"name": f"train_step B={batch} devices=1 [xla]", "batch": batch, "baseline": True,
+         "median_s": step + 10, "min_s": step + 9}]}
 
   logs = []
   results = benchmark.run_benchmark(opts, get_config=presets.get_config, log=logs.append,
@@ -183,17 +188,29 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   assert train["finite"] and train["batch"] == 2 and train["pairs_per_s"] > 0
   assert train["flops"] > results["stages"][0]["flops"]  # fwd + bwd of 2 pairs > 1 fwd stage
   assert results["memory"]["peak_bytes"] > results["memory"]["state_bytes"] > 0
-  assert [c[2] for c in runner_calls] == ["", benchmark.TCMALLOC_PATH] * 2  # alternating
-  assert results["allocators"]["default"]["median_s"] == 3.0  # median of 2 s and 4 s
-  assert results["allocators"]["tcmalloc"]["pairs_per_s"] == pytest.approx(2 / 4.0)
-  names = {t["name"] for t in results["targets"]}
+  # Alternating default, glibc-tuned, tcmalloc: the environments the child processes get.
+  envs = [c[2] for c in runner_calls]
+  assert [e.get("LD_PRELOAD") for e in envs] == [None, None, benchmark.TCMALLOC_PATH] * 2
+  assert [e.get("GLIBC_TUNABLES") for e in envs] == [None, allocator.GLIBC_TUNABLES, None] * 2
+  assert envs[0][allocator.OPT_OUT_VAR] == allocator.OPT_OUT_VALUE  # no re-exec with tunables
+  allocs = results["allocators"]
+  assert allocs["default"]["median_s"] == 3.5  # median of 2 s and 5 s
+  assert allocs["default"]["baseline_median_s"] == 13.5 and allocs["default"]["min_s"] == 1.5
+  assert allocs["glibc-tuned"]["median_s"] == 4.5  # 3 s and 6 s
+  assert allocs["tcmalloc"]["pairs_per_s"] == pytest.approx(2 / 5.5)
+  by_name = {t["name"]: t for t in results["targets"]}
+  names = set(by_name)
   assert any("cumsum" in n for n in names) and any("peak memory" in n for n in names)
   assert any("[explicit] / [xla]" in n for n in names)
+  (fresh,) = [t for n, t in by_name.items() if "fresh processes" in n]
+  assert "[explicit, glibc-tuned] / [xla, glibc default]" in fresh["name"]
+  assert fresh["value"] == pytest.approx(13.5 / 4.5)  # the default's baseline / tuned preset
+  assert fresh["value_of_minima"] == pytest.approx(11.0 / 2.5) and fresh["met"]
   table = benchmark.format_table(kernel_rows)
   assert all(f"lift_splat[{s}] fwd+bwd" in table for s in lss.SPLATS)
   section = benchmark.markdown_section(results)
   assert "Limits: fp32 GEMM" in section and "allocator" in section and "| target (" in section
-  assert "Allocator (train step" in section
+  assert "Allocators (train section" in section and "glibc-tuned 0.44" in section
 
 
 def test_stages_time_the_refinement(fast_compiles):
@@ -232,6 +249,8 @@ def test_cli_limits_with_simulated_devices(tmp_path):
   out = tmp_path / "limits.json"
   md = tmp_path / "section.md"
   env = dict(os.environ, XLA_FLAGS="")  # the CLI sets the device count itself
+  for key in ("GLIBC_TUNABLES", "LD_PRELOAD", allocator.OPT_OUT_VAR):  # it sets the allocator too
+    env.pop(key, None)
   done = subprocess.run(
       [sys.executable, "-m", "experiments.benchmark", "--only", "limits", "--devices", "3",
        "--budget", "0.01", "--json", str(out), "--markdown", str(md)],
@@ -240,6 +259,9 @@ def test_cli_limits_with_simulated_devices(tmp_path):
   results = json.loads(out.read_text())
   assert results["machine"]["device_count"] == 3
   assert "xla_cpu_experimental_ynn_fusion_type" in results["machine"]["xla_flags"]
+  if allocator.tuned_environ({}) is not None:  # glibc Linux: the CLI re-executed itself once
+    assert results["machine"]["glibc_tunables"] == allocator.GLIBC_TUNABLES
+    assert results["machine"]["allocator"] == "glibc malloc, tuned (bevodom_jax.allocator)"
   assert results["limits"]["gemm"]["flop_per_s"] > 0
   assert "Limits: fp32 GEMM" in md.read_text()
 

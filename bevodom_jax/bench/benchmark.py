@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bevodom_jax import allocator as allocator_lib
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
 from bevodom_jax import geometry, lss, models, poses
@@ -769,7 +770,8 @@ def train_step_memory(cfg: config_lib.Config, global_batch: int) -> dict:
 
 
 def machine_info() -> dict[str, Any]:
-  """CPU model, cores, memory, device kind, allocator (LD_PRELOAD), versions, XLA_FLAGS."""
+  """CPU model, cores, memory, device kind, allocator (`allocator.describe`), versions,
+  XLA_FLAGS, GLIBC_TUNABLES."""
   cpu = platform.processor() or platform.machine()
   try:
     with open("/proc/cpuinfo") as f:
@@ -783,12 +785,12 @@ def machine_info() -> dict[str, Any]:
   except (ValueError, OSError, AttributeError):
     pass
   preload = os.environ.get("LD_PRELOAD", "")
-  allocator = ("tcmalloc" if "tcmalloc" in preload else
-               "jemalloc" if "jemalloc" in preload else "default (glibc malloc)")
+  allocator = allocator_lib.describe()
   device = jax.devices()[0]
   return {"cpu": cpu, "cpu_count": os.cpu_count(), "memory_gib": memory_gib,
           "backend": jax.default_backend(), "device_kind": device.device_kind,
           "device_count": jax.device_count(), "allocator": allocator, "ld_preload": preload,
+          "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
           "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
           "python": platform.python_version(), "date": time.strftime("%Y-%m-%d %H:%M %Z")}
 
@@ -1124,31 +1126,61 @@ def _memory(run: _Run) -> None:
   run.log(f"  peak {memory['peak_bytes'] / GIB:.2f} GiB (compile {memory['compile_s']:.1f} s)")
 
 
+def allocator_variants() -> tuple[tuple[str, dict[str, str | None]], ...]:
+  """The allocators the "allocators" section compares, in turn, as environment changes of the
+  child process (None: unset). "default" is glibc as a process finds it (the allocator of the
+  baseline step); "glibc-tuned" what the `experiments` commands run with
+  (`bevodom_jax.allocator`); "tcmalloc" preloaded."""
+  return (("default", {allocator_lib.OPT_OUT_VAR: allocator_lib.OPT_OUT_VALUE,
+                       "GLIBC_TUNABLES": None, "LD_PRELOAD": None}),
+          ("glibc-tuned", {"GLIBC_TUNABLES": allocator_lib.GLIBC_TUNABLES, "LD_PRELOAD": None}),
+          ("tcmalloc", {"LD_PRELOAD": TCMALLOC_PATH, "GLIBC_TUNABLES": None}))
+
+
 def _allocators(run: _Run) -> None:
-  """The train step in subprocesses with the default allocator and with tcmalloc (Linux CPU)."""
+  """The train section in fresh processes, one per allocator of `allocator_variants()`, in
+  alternating turns (Linux CPU): the preset's step and the baseline step under each."""
   opts = run.opts
   if run.allocator_runner is None or platform.system() != "Linux" or not run.cpu:
     run.results["allocators"] = {"skipped": "Linux CPU only, and needs the CLI's subprocess runner"}
     return
   batch = opts.allocator_batch or max(run.batches)
-  # Interleaved (default, tcmalloc, default, tcmalloc) so that load from other processes on a
-  # shared machine hits both; the first run fills a compilation cache the others reuse.
+  # Interleaved (A B C A B C) so that load from other processes on a shared machine hits every
+  # allocator alike; the first run fills a compilation cache the others reuse.
   runs: dict[str, Any] = {}
-  for name, preload in (("default", ""), ("tcmalloc", TCMALLOC_PATH)) * 2:
+  for name, env in allocator_variants() * 2:
+    preload = env.get("LD_PRELOAD")
     if preload and not os.path.exists(preload):
       runs[name] = {"skipped": f"{preload} missing: apt-get install -y libtcmalloc-minimal4"}
       continue
     run.log(f"allocator {name}: train step in a subprocess ...")
-    row = run.allocator_runner(opts.config, batch, opts.budget_s, preload)
-    runs.setdefault(name, {"runs": []})["runs"].append(row)
-    if "median_s" in row:
-      run.log(f"  {name}: {batch / row['median_s']:.2f} pairs/s")
-  for name, entry in runs.items():
-    medians = [r["median_s"] for r in entry.get("runs", []) if "median_s" in r]
-    if medians:
-      entry["median_s"] = float(np.median(medians))
-      entry["pairs_per_s"] = batch / entry["median_s"]
+    rows = run.allocator_runner(opts.config, batch, opts.budget_s, env)
+    entry = runs.setdefault(name, {"runs": []})
+    if "error" in rows:
+      entry["runs"].append(rows)
+      continue
+    own = [r for r in rows["train"] if r["batch"] == batch and not r.get("baseline")
+           and not r.get("option")]
+    base = [r for r in rows["train"] if r.get("baseline")]
+    entry["allocator"] = rows["allocator"]
+    entry["runs"].append({"median_s": own[-1]["median_s"], "min_s": own[-1]["min_s"],
+                          "name": own[-1]["name"],
+                          **({"baseline_median_s": base[0]["median_s"],
+                              "baseline_min_s": base[0]["min_s"],
+                              "baseline_name": base[0]["name"]} if base else {})})
+    run.log(f"  {name}: {batch / own[-1]['median_s']:.2f} pairs/s"
+            + (f" (baseline {batch / base[0]['median_s']:.2f})" if base else ""))
+  for entry in runs.values():
+    timed = [r for r in entry.get("runs", []) if "median_s" in r]
+    if timed:
       entry["batch"] = batch
+      entry["median_s"] = float(np.median([r["median_s"] for r in timed]))
+      entry["min_s"] = min(r["min_s"] for r in timed)
+      entry["pairs_per_s"] = batch / entry["median_s"]
+      if all("baseline_median_s" in r for r in timed):
+        entry["baseline_median_s"] = float(np.median([r["baseline_median_s"] for r in timed]))
+        entry["baseline_min_s"] = min(r["baseline_min_s"] for r in timed)
+        entry["baseline_pairs_per_s"] = batch / entry["baseline_median_s"]
   run.results["allocators"] = runs
 
 
@@ -1174,8 +1206,10 @@ def run_benchmark(opts: Options, *, get_config: Callable[[str], config_lib.Confi
 
   `get_config(name) -> Config`: the presets `opts` names (the CLI passes
   `experiments.configs.kitti.get_config`).
-  `allocator_runner(config, batch, budget_s, preload) -> train row`: runs the train step in a
-  subprocess with `LD_PRELOAD=preload` (the CLI passes one; without it the section is skipped).
+  `allocator_runner(config, batch, budget_s, env) -> {"train": rows, "allocator": str}` (or
+  {"error": str}): runs the train section (`--only train`) in a fresh process with the
+  environment changed by `env` (a value None unsets the variable); the CLI passes one, without
+  it the "allocators" section is skipped.
   """
   unknown = set(opts.sections) - set(SECTIONS)
   if unknown:
@@ -1271,6 +1305,19 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                           "alternating, same run)",
                   "value": ratio, "value_of_minima": base["min_s"] / row["min_s"],
                   "goal": ">= 3", "met": ratio >= 3.0})
+  # The same two steps in fresh processes: the preset's under the allocator the `experiments`
+  # commands set, the baseline's under glibc's defaults (the code before issue 13's work).
+  allocators = results.get("allocators", {})
+  tuned, default = allocators.get("glibc-tuned", {}), allocators.get("default", {})
+  if "median_s" in tuned and "baseline_median_s" in default:
+    opening = lambda name: name[name.index("["):name.index("]")]  # "[explicit" of a row name
+    mine = opening(tuned["runs"][-1]["name"]) + ", glibc-tuned]"
+    base = opening(tuned["runs"][-1].get("baseline_name", "[xla]")) + ", glibc default]"
+    ratio = default["baseline_median_s"] / tuned["median_s"]
+    out.append({"name": f"train step pairs/s {mine} / {base} (B = {tuned['batch']}, fresh "
+                        "processes alternating, same run)",
+                "value": ratio, "value_of_minima": default["baseline_min_s"] / tuned["min_s"],
+                "goal": ">= 3", "met": ratio >= 3.0})
   memory = results.get("memory")
   if memory and memory.get("peak_bytes"):
     out.append({"name": f"{memory['config']} train step B = {memory['batch']} peak memory (GB, "
@@ -1330,11 +1377,11 @@ def markdown_section(results: dict[str, Any]) -> str:
   timed = {k: v for k, v in allocators.items() if isinstance(v, dict) and "pairs_per_s" in v}
   if timed:
     lines.append("")
-    lines.append("Allocator (train step, B = " + str(next(iter(timed.values()))["batch"])
-                 + ", subprocesses run alternately): " + ", ".join(
-        f"{k} {v['pairs_per_s']:.2f} pairs/s (median of "
-        + " / ".join(_fmt_s(r["median_s"]) for r in v["runs"] if "median_s" in r) + ")"
-        for k, v in timed.items()) + ".")
+    lines.append("Allocators (train section in fresh processes, run alternately; B = "
+                 + str(next(iter(timed.values()))["batch"]) + ", pairs/s of the medians): "
+                 + ", ".join(f"{k} {v['pairs_per_s']:.2f}" + (
+                     f" (baseline step {v['baseline_pairs_per_s']:.2f})"
+                     if "baseline_pairs_per_s" in v else "") for k, v in timed.items()) + ".")
   if results.get("targets"):
     lines.append("")
     lines.append(markdown_table(
