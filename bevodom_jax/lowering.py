@@ -7,8 +7,9 @@ function (up to float rounding), only the XLA program differs.
   others against in the same run.
 - "explicit": forms written for XLA:CPU, from a per-thunk trace of the train step (the shares
   below are of that trace, taken while another job shared the machine; on a quiet machine the
-  whole step gained 1.25 x timed in alternation with "xla", README "Benchmarks"; single
-  back-to-back runs on the same machine ranged from 0.90 to 1.07 x):
+  whole step gained 1.25 x timed in alternation with "xla" under glibc's default malloc, and
+  1.05 x under the tunables the commands now run with (`bevodom_jax/allocator.py`; README
+  "Benchmarks"): what these forms saved was mostly the cost of fresh buffers):
     * 1x1 convs as one GEMM (XLA's kernel-gradient conv of the 64 -> 320 head: ~3 %);
     * replicate padding with a hand-written backward (the transpose of the edge pad was a chain
       of full-size pads and adds: ~8 %), and for stride-1 3x3 convs no padded copy at all: the
