@@ -20,8 +20,9 @@ Image -> trajectory, one file per step (each folder is one stage; read them in t
 
 Shared by every stage: `config` (the config schema), `poses` (rig, yaw, SE(2)/SE(3), relative
 motion), `geometry`, `io_utils` (atomic writes), `lowering` (how a few ops are written per
-backend, `model.lowering`), `allocator` (the glibc malloc tunables the commands re-execute with). `bevodom_jax/reference/` holds the NumPy twins the
-tests compare against; `bevodom_jax/bench/` the benchmark. Entry points: `python -m
+backend, `model.lowering`), `allocator` (the glibc malloc tunables the commands re-execute
+with). `bevodom_jax/reference/` holds the NumPy twins the tests compare against;
+`bevodom_jax/bench/` the benchmark. Entry points: `python -m
 experiments.kitti` (end to end), `python -m experiments.predict` (a trained model on frames),
 `python -m experiments.benchmark`, `python -m data_prep.kitti`.
 

@@ -10,7 +10,7 @@ itself with them before it starts (`reexec_with_tuned_malloc`, called from the `
 blocks of `experiments/`); importing `bevodom_jax` changes nothing.
 
 Opt out with `BEVODOM_MALLOC=system`; a `GLIBC_TUNABLES` or an `LD_PRELOAD` allocator (tcmalloc,
-jemalloc) that the user set is left alone.
+jemalloc, mimalloc) that the user set is left alone.
 """
 
 from __future__ import annotations

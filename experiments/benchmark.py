@@ -21,7 +21,7 @@ Like the other commands, this one re-executes itself with `bevodom_jax.allocator
 tunables (opt out: `BEVODOM_MALLOC=system`), so the in-process rows run with them.
 
 `--devices N` sets `--xla_force_host_platform_device_count=N` before JAX starts (on CPU the
-devices are simulated: the scaling shows the overhead only). The default run takes ~10 minutes
+devices are simulated: the scaling shows the overhead only). The default run takes ~15 minutes
 on a 2-core CPU.
 
 GPU (paper numbers, frames/s beside the paper's > 60 fps on an RTX 4090):
