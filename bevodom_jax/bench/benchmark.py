@@ -1311,8 +1311,9 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
   tuned, default = allocators.get("glibc-tuned", {}), allocators.get("default", {})
   if "median_s" in tuned and "baseline_median_s" in default:
     opening = lambda name: name[name.index("["):name.index("]")]  # "[explicit" of a row name
-    mine = opening(tuned["runs"][-1]["name"]) + ", glibc-tuned]"
-    base = opening(tuned["runs"][-1].get("baseline_name", "[xla]")) + ", glibc default]"
+    last_timed = lambda entry: [r for r in entry["runs"] if "median_s" in r][-1]  # not an error
+    mine = opening(last_timed(tuned)["name"]) + ", glibc-tuned]"
+    base = opening(last_timed(default)["baseline_name"]) + ", glibc default]"
     ratio = default["baseline_median_s"] / tuned["median_s"]
     out.append({"name": f"train step pairs/s {mine} / {base} (B = {tuned['batch']}, fresh "
                         "processes alternating, same run)",
