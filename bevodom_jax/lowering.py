@@ -20,7 +20,10 @@ function (up to float rounding), only the XLA program differs.
       over every point: ~6 %);
     * the compact encoder's high-pass cell means as GEMMs with the cell average folded into the
       blur matrices (`compact.highpass_cell_means`; the 320 x 320 column blur and the patch
-      mean: ~4 %).
+      mean: ~4 %);
+    * (2026-12-24, under the tunables) the replicate-padded 3x3 conv's backward written by hand
+      (that of the edge pad + VALID conv) and GroupNorm's statistics as per-channel sums first
+      (`group_norm`): the train step 1.07 x and 1.09 x together, timed in alternation.
 - "auto" (default): `FASTEST_LOWERING` of the backend (measured with `python -m
   experiments.benchmark`, README "Benchmarks"), else "xla".
 """
@@ -115,15 +118,51 @@ def _ring(strip: jax.Array) -> jax.Array:
   return jnp.pad(strip, pad, mode="edge") - jnp.pad(strip, pad)
 
 
+def _conv_3x3(lhs, rhs, padding, dimension_numbers, precision):
+  return jax.lax.conv_general_dilated(lhs, rhs, (1, 1), padding,
+                                      dimension_numbers=dimension_numbers, precision=precision)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_replicate_3x3(lhs, rhs, dimension_numbers, precision):
+  conv = functools.partial(_conv_3x3, dimension_numbers=dimension_numbers, precision=precision)
+  out = conv(lhs, rhs, ((1, 1), (1, 1)))
+  top = conv(_ring(lhs[:, :2])[:, :3], rhs, "VALID")  # output row 0
+  bottom = conv(_ring(lhs[:, -2:])[:, -3:], rhs, "VALID")  # row H - 1
+  left = conv(_ring(lhs[:, :, :2])[:, :, :3], rhs, "VALID")[:, 1:-1]  # col 0, rows 1..
+  right = conv(_ring(lhs[:, :, -2:])[:, :, -3:], rhs, "VALID")[:, 1:-1]
+  out = out.at[:, :1].add(top).at[:, -1:].add(bottom)
+  return out.at[:, 1:-1, :1].add(left).at[:, 1:-1, -1:].add(right)
+
+
+def _conv_replicate_3x3_fwd(lhs, rhs, dimension_numbers, precision):
+  return _conv_replicate_3x3(lhs, rhs, dimension_numbers, precision), (lhs, rhs)
+
+
+def _conv_replicate_3x3_bwd(dimension_numbers, precision, residuals, g):
+  # The backward of the plain form (VALID conv over the edge-padded map, then the edge pad's
+  # transpose): one input-gradient and one kernel-gradient conv. The autodiff of the forward's
+  # ring correction instead padded each strip's gradient to full size, and XLA:CPU fused that
+  # chain into a slow full-size loop (a per-thunk trace of the `cpu` step; DESIGN.md).
+  lhs, rhs = residuals
+  padded = jnp.pad(lhs, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+  _, vjp = jax.vjp(lambda p, w: _conv_3x3(p, w, "VALID", dimension_numbers, precision),
+                   padded, rhs)
+  d_padded, d_rhs = vjp(g)
+  return _edge_pad_1_bwd(None, d_padded)[0], d_rhs
+
+
+_conv_replicate_3x3.defvjp(_conv_replicate_3x3_fwd, _conv_replicate_3x3_bwd)
+
+
 def conv_replicate_padded(lhs, rhs, window_strides, padding, lhs_dilation=None,
                           rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
                           precision=None, **unused):
   """A 3x3 stride-1 NHWC / HWIO conv of `lhs` replicate-padded by one pixel (give it to
-  `flax.linen.Conv` with padding ((1, 1), (1, 1))), as XLA's conv with that padding as zeros
-  plus the conv of the difference, which lives on the border ring: four strips of three rows or
-  columns, one output row or column each. Linear in `lhs`, so the same result."""
-  conv = functools.partial(jax.lax.conv_general_dilated, window_strides=(1, 1),
-                           dimension_numbers=dimension_numbers, precision=precision)
+  `flax.linen.Conv` with padding ((1, 1), (1, 1))). Forward: XLA's conv with that padding as
+  zeros plus the conv of the difference, which lives on the border ring: four strips of three
+  rows or columns, one output row or column each (linear in `lhs`, so the same result).
+  Backward: that of the edge pad + VALID conv (a custom VJP)."""
   height, width = lhs.shape[1:3]
   if (rhs.shape[:2] != (3, 3) or tuple(window_strides) != (1, 1) or feature_group_count != 1
       or any(d not in (None, 1) for d in (*(lhs_dilation or ()), *(rhs_dilation or ())))
@@ -131,10 +170,31 @@ def conv_replicate_padded(lhs, rhs, window_strides, padding, lhs_dilation=None,
     raise ValueError(f"conv_replicate_padded: needs a 3x3 stride-1 conv with padding 1 of a map "
                      f"of at least 3 x 3, got kernel {rhs.shape}, strides {window_strides}, "
                      f"padding {padding}, input {lhs.shape}")
-  out = conv(lhs, rhs, padding=((1, 1), (1, 1)))
-  top = conv(_ring(lhs[:, :2])[:, :3], rhs, padding="VALID")  # output row 0
-  bottom = conv(_ring(lhs[:, -2:])[:, -3:], rhs, padding="VALID")  # row H - 1
-  left = conv(_ring(lhs[:, :, :2])[:, :, :3], rhs, padding="VALID")[:, 1:-1]  # col 0, rows 1..
-  right = conv(_ring(lhs[:, :, -2:])[:, :, -3:], rhs, padding="VALID")[:, 1:-1]
-  out = out.at[:, :1].add(top).at[:, -1:].add(bottom)
-  return out.at[:, 1:-1, :1].add(left).at[:, 1:-1, -1:].add(right)
+  return _conv_replicate_3x3(lhs, rhs, dimension_numbers, precision)
+
+
+# ---------------------------------------------------------------------------------------------
+# GroupNorm.
+
+
+def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int,
+               epsilon: float) -> jax.Array:
+  """GroupNorm of `x [N, ..., C]` over every axis but N within each of `groups` channel groups
+  (flax's `nn.GroupNorm`: mean and E[x^2] - mean^2 in float32, then the per-channel scale and
+  bias), written as per-channel sums over the pixels first and the group sums of those [N, C]
+  second. flax reduces the [N, H, W, G, C / G] view over three strided axes in one go, which
+  XLA:CPU runs ~2x slower forward + backward (GroupNorm at the `cpu` step's shapes)."""
+  batch, channels = x.shape[0], x.shape[-1]
+  if channels % groups:
+    raise ValueError(f"group_norm: {channels} channels do not split into {groups} groups")
+  flat = x.reshape(batch, -1, channels).astype(jnp.float32)  # [N, P, C]
+  count = flat.shape[1] * (channels // groups)
+  sums = jnp.sum(flat, axis=1).reshape(batch, groups, -1).sum(-1)  # [N, G]
+  squares = jnp.sum(flat * flat, axis=1).reshape(batch, groups, -1).sum(-1)
+  mean = sums / count
+  var = jnp.maximum(squares / count - mean * mean, 0.0)
+  inv = jnp.repeat(jax.lax.rsqrt(var + epsilon), channels // groups, axis=1)  # [N, C]
+  mul = inv * scale.astype(jnp.float32)
+  add = bias.astype(jnp.float32) - jnp.repeat(mean, channels // groups, axis=1) * mul
+  out = flat * mul[:, None] + add[:, None]
+  return out.reshape(x.shape).astype(x.dtype)

@@ -199,6 +199,21 @@ def _replicate_conv_loops(x, w):
   return out
 
 
+def _replicate_conv_grads_loops(x, w, g):
+  """Gradients of `_replicate_conv_loops` for the output cotangent g: every output pixel sends
+  g @ w^T to the (clamped) input pixel it read, and src^T g to the kernel tap."""
+  batch, height, width, _ = x.shape
+  dx, dw = np.zeros(x.shape), np.zeros(w.shape)
+  for i in range(height):
+    for j in range(width):
+      for a in range(3):
+        for c in range(3):
+          si, sj = min(max(i + a - 1, 0), height - 1), min(max(j + c - 1, 0), width - 1)
+          dx[:, si, sj] += g[:, i, j] @ w[a, c].T
+          dw[a, c] += x[:, si, sj].T @ g[:, i, j]
+  return dx, dw
+
+
 @pytest.mark.parametrize("hw", [(3, 3), (4, 7), (9, 5)])
 def test_conv_replicate_padded(hw):
   rng = np.random.default_rng(4)
@@ -208,13 +223,60 @@ def test_conv_replicate_padded(hw):
       x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
   np.testing.assert_allclose(np.asarray(jax.jit(conv)(x, w)), _replicate_conv_loops(x, w),
                              rtol=1e-5, atol=1e-5)
-  # Its gradients are those of the plain form (edge pad, then a VALID conv).
-  plain = lambda x, w: jax.lax.conv_general_dilated(
-      jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge"), w, (1, 1), "VALID",
-      dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  # Its hand-written backward against the loops' gradients, under jit.
   g = rng.normal(size=(2, *hw, 4)).astype(np.float32)
-  for got, want in zip(jax.vjp(conv, x, w)[1](g), jax.vjp(plain, x, w)[1](g)):
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-4)
+  got = jax.jit(lambda x, w, g: jax.vjp(conv, x, w)[1](g))(x, w, g)
+  for got_one, want in zip(got, _replicate_conv_grads_loops(x, w, g)):
+    np.testing.assert_allclose(np.asarray(got_one), want, rtol=1e-4, atol=1e-4)
   with pytest.raises(ValueError, match="conv_replicate_padded"):
     lowering.conv_replicate_padded(x, w, (2, 2), ((1, 1), (1, 1)),
                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _group_norm_loops(x, scale, bias, groups, eps):
+  """GroupNorm per example and group: mean and (biased) variance over the pixels and the
+  group's channels, in float64."""
+  x = x.astype(np.float64)
+  out = np.zeros_like(x)
+  size = x.shape[-1] // groups
+  for n in range(x.shape[0]):
+    for k in range(groups):
+      part = x[n, ..., k * size:(k + 1) * size]
+      mean = part.sum() / part.size
+      var = ((part - mean) ** 2).sum() / part.size
+      out[n, ..., k * size:(k + 1) * size] = (part - mean) / np.sqrt(var + eps)
+  return out * scale + bias
+
+
+@pytest.mark.parametrize("shape, groups", [((2, 5, 7, 16), 8), ((3, 4, 6, 12), 4),
+                                           ((2, 9, 32), 8)])
+def test_group_norm(shape, groups):
+  rng = np.random.default_rng(5)
+  x = (3.0 * rng.normal(size=shape) + 1.5).astype(np.float32)  # a mean, so E[x^2] - m^2 is tested
+  scale = rng.normal(size=shape[-1]).astype(np.float32)
+  bias = rng.normal(size=shape[-1]).astype(np.float32)
+  got = jax.jit(lowering.group_norm, static_argnums=(3, 4))(x, scale, bias, groups, 1e-5)
+  np.testing.assert_allclose(np.asarray(got), _group_norm_loops(x, scale, bias, groups, 1e-5),
+                             rtol=1e-4, atol=1e-4)
+  with pytest.raises(ValueError, match="group_norm"):
+    lowering.group_norm(x, scale, bias, 5, 1e-5)
+
+
+def test_group_norm_module_matches_flax():
+  """The "explicit" GroupNorm module: flax's parameters (names, shapes, init) and its values and
+  gradients under jit, on the 24 x 80 x 32 map of the `cpu` encoder."""
+  import flax.linen as nn
+  from bevodom_jax.models import resnet
+  rng = np.random.default_rng(6)
+  x = jnp.asarray((2.0 * rng.normal(size=(4, 24, 80, 32)) - 1.0).astype(np.float32))
+  ours, theirs = resnet.GroupNorm(num_groups=8), nn.GroupNorm(num_groups=8, epsilon=resnet.BN_EPS)
+  v_ours, v_theirs = ours.init(jax.random.key(0), x), theirs.init(jax.random.key(0), x)
+  assert jax.tree.map(np.shape, v_ours) == jax.tree.map(np.shape, v_theirs)
+  params = {"params": {"scale": jnp.linspace(0.5, 1.5, 32), "bias": jnp.linspace(-1.0, 1.0, 32)}}
+  weight = jnp.asarray(rng.normal(size=x.shape).astype(np.float32))
+  grads = [jax.jit(jax.grad(lambda v, x, m=m: jnp.sum(jnp.tanh(m.apply(v, x)) * weight),
+                            argnums=(0, 1)))(params, x) for m in (ours, theirs)]
+  np.testing.assert_allclose(np.asarray(ours.apply(params, x)), np.asarray(theirs.apply(params, x)),
+                             rtol=1e-5, atol=1e-5)
+  for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)

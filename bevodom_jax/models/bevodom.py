@@ -87,7 +87,8 @@ def conv_bev(bev: jax.Array, channels: int, norm: str, train: bool, *, dtype: An
   """One 3x3 conv (zero padding) + norm on each BEV map `[2B, X', Y', C] -> [2B, X', Y', F]`;
   no activation, so the maps keep both signs for the dot product."""
   x = conv(channels, 3, dtype=dtype, lowering=lowering, name="bev_conv")(bev)
-  return norm_layer(norm, train, dtype=dtype, axis_name=bn_axis_name, name="bev_norm")(x)
+  return norm_layer(norm, train, dtype=dtype, axis_name=bn_axis_name, name="bev_norm",
+                    lowering=lowering)(x)
 
 
 def correlate_pairs(corr_cfg: config_lib.CorrelationConfig, bev: jax.Array,

@@ -131,7 +131,7 @@ class CompactEncoder(nn.Module):
     block = dict(dtype=self.dtype, bn_axis_name=self.bn_axis_name, norm=self.norm,
                  lowering=self.lowering)
     stem_norm = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
-                           name="stem_norm")
+                           name="stem_norm", lowering=self.lowering)
     if self.stem == "patch4":
       x = nn.Dense(self.width, dtype=self.dtype, name="stem_patch")(patchify(images, 4))
       x = nn.relu(stem_norm(x))

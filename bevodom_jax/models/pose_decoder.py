@@ -114,7 +114,7 @@ class PoseDecoder(nn.Module):
         x = conv(padding="VALID")(lowering_lib.edge_pad_1(x, self.lowering))  # replicate pad
       if self.use_batchnorm:
         x = norm_layer(self.norm, train, dtype=self.dtype, axis_name=self.bn_axis_name,
-                       name=f"bn{index}")(x)
+                       name=f"bn{index}", lowering=self.lowering)(x)
         x = nn.leaky_relu(x, 0.01)
       else:
         x = nn.relu(x)

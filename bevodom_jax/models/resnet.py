@@ -60,10 +60,28 @@ NORMS = ("batch", "group")
 GROUP_NORM_GROUPS = 8
 
 
+class GroupNorm(nn.Module):
+  """`nn.GroupNorm` (the same parameters "scale" and "bias" [C]) computed by
+  `lowering.group_norm`, the form for `model.lowering="explicit"`."""
+
+  num_groups: int
+  epsilon: float = BN_EPS
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    channels = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (channels,), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (channels,), jnp.float32)
+    return lowering_lib.group_norm(x, scale, bias, self.num_groups,
+                                   self.epsilon).astype(self.dtype)
+
+
 def norm_layer(kind: str, train: bool, *, dtype: Any, name: str,
-               axis_name: str | None = None):
+               axis_name: str | None = None, lowering: str = "xla"):
   """"batch": `batch_norm`; "group": GroupNorm over 8 groups (fewer when the channels are not a
-  multiple of 8), per example, so it needs no batch statistics and trains the same at any batch.
+  multiple of 8), per example, so it needs no batch statistics and trains the same at any batch
+  (flax's, or `GroupNorm` above when `lowering` resolves to "explicit").
   Returns a callable `f32[..., C] -> f32[..., C]`."""
   if kind == "batch":
     return batch_norm(train, dtype=dtype, axis_name=axis_name, name=name)
@@ -72,6 +90,8 @@ def norm_layer(kind: str, train: bool, *, dtype: Any, name: str,
 
   def apply(x):
     groups = math.gcd(GROUP_NORM_GROUPS, x.shape[-1])
+    if lowering_lib.resolve(lowering) == "explicit":
+      return GroupNorm(num_groups=groups, epsilon=BN_EPS, dtype=dtype, name=name)(x)
     return nn.GroupNorm(num_groups=groups, epsilon=BN_EPS, dtype=dtype, name=name)(x)
 
   return apply
@@ -91,7 +111,7 @@ class BasicBlock(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
     bn = functools.partial(norm_layer, self.norm, train, dtype=self.dtype,
-                           axis_name=self.bn_axis_name)
+                           axis_name=self.bn_axis_name, lowering=self.lowering)
     cv = functools.partial(conv, dtype=self.dtype, lowering=self.lowering)
     y = cv(self.features, 3, self.stride, name="conv1")(x)
     y = nn.relu(bn(name="bn1")(y))

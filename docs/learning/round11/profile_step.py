@@ -5,8 +5,12 @@
 Times the AOT-compiled step (8 pairs, state donated and fed back), records three steps with
 `jax.profiler` (Perfetto trace), maps each XLA:CPU thunk to the `op_name` of its HLO instruction
 (forward or backward: "transpose(" in the name) and prints the milliseconds per step by model part.
-Thunks without an op name are listed by their own name (on jax 0.10.2 these are mostly the convs'
-kernel gradients, `f32[Cout, 3, 3, Cin]` outputs).
+Thunks without an op name are listed by their own name.
+
+On jax 0.10.2 with the workaround set, most of XLA:CPU's (Eigen) convolutions emit no trace event:
+their time is the gap between the step and the summed thunks, not a line of the table. (Before
+2026-12-24 this script imported jax first, so it traced XLA's default program, whose convs are
+YNNPACK fusions: a different program, 0.82 x the speed of the one the commands run.)
 """
 
 import argparse
@@ -18,11 +22,13 @@ import re
 import tempfile
 import time
 
+# bevodom_jax before jax: importing it first is what sets the YNNPACK-fusion workaround in
+# XLA_FLAGS (bevodom_jax/__init__.py), so the trace is of the program the commands run.
+from bevodom_jax import config as config_lib  # isort: skip
+from bevodom_jax.bench import benchmark as bench  # isort: skip
 import jax
 import numpy as np
 
-from bevodom_jax import config as config_lib
-from bevodom_jax.bench import benchmark as bench
 from bevodom_jax.train import sharding as sharding_lib
 from bevodom_jax.train import step as train_lib
 from experiments.configs import kitti as presets
