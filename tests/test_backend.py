@@ -29,3 +29,12 @@ def _max_error(prelude: str) -> float:
 def test_importing_bevodom_jax_first_protects_the_jitted_expression():
   # The same expression the correlation builds; rtol-scale error of fp32 sums over 8 channels.
   assert _max_error("import bevodom_jax") < 1e-4
+
+
+def test_tests_run_the_fusion_kinds_the_commands_run():
+  # tests/conftest.py sets the flag before bevodom_jax is imported; it must be the same value.
+  import os
+
+  import bevodom_jax
+  assert (f"--xla_cpu_experimental_ynn_fusion_type={bevodom_jax.YNN_FUSION_TYPES}"
+          in os.environ["XLA_FLAGS"])

@@ -193,6 +193,9 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   assert [e.get("LD_PRELOAD") for e in envs] == [None, None, benchmark.TCMALLOC_PATH] * 2
   assert [e.get("GLIBC_TUNABLES") for e in envs] == [None, allocator.GLIBC_TUNABLES, None] * 2
   assert envs[0][allocator.OPT_OUT_VAR] == allocator.OPT_OUT_VALUE  # no re-exec with tunables
+  # The baseline's program: no YNNPACK fusion; the others keep the commands' (inherited).
+  assert envs[0]["XLA_FLAGS"].split()[-1] == "--xla_cpu_experimental_ynn_fusion_type="
+  assert all("XLA_FLAGS" not in e for e in envs[1:3])
   allocs = results["allocators"]
   assert allocs["default"]["median_s"] == 3.5  # median of 2 s and 5 s
   assert allocs["default"]["baseline_median_s"] == 13.5 and allocs["default"]["min_s"] == 1.5
@@ -203,7 +206,7 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   assert any("cumsum" in n for n in names) and any("peak memory" in n for n in names)
   assert any("[explicit] / [xla]" in n for n in names)
   (fresh,) = [t for n, t in by_name.items() if "fresh processes" in n]
-  assert "[explicit, glibc-tuned] / [xla, glibc default]" in fresh["name"]
+  assert "[explicit, glibc-tuned] / [xla, glibc default, no YNNPACK]" in fresh["name"]
   assert fresh["value"] == pytest.approx(13.5 / 4.5)  # the default's baseline / tuned preset
   assert fresh["value_of_minima"] == pytest.approx(11.0 / 2.5) and fresh["met"]
   table = benchmark.format_table(kernel_rows)
@@ -236,6 +239,14 @@ def test_stages_time_the_refinement(fast_compiles):
                                 budget_s=0.01)
   assert [r["variant"] for r in rows] == list(chain)
   assert all(r["median_s"] > 0 and r["flops"] > 0 for r in rows)
+
+
+def test_with_ynn_fusion_types_replaces_only_that_flag():
+  flags = "--xla_force_host_platform_device_count=2 --xla_cpu_experimental_ynn_fusion_type=a,b"
+  assert benchmark.with_ynn_fusion_types(flags, "") == (
+      "--xla_force_host_platform_device_count=2 --xla_cpu_experimental_ynn_fusion_type=")
+  assert benchmark.with_ynn_fusion_types("", "individual_dot") == (
+      "--xla_cpu_experimental_ynn_fusion_type=individual_dot")
 
 
 def test_unknown_section_is_an_error():

@@ -1126,13 +1126,28 @@ def _memory(run: _Run) -> None:
   run.log(f"  peak {memory['peak_bytes'] / GIB:.2f} GiB (compile {memory['compile_s']:.1f} s)")
 
 
+# The YNNPACK fusion kinds of the program before issue 13's work (none; bevodom_jax/__init__.py
+# now keeps its single dots): the "default" child's, so the bar's baseline is that program.
+BASELINE_YNN_FUSION_TYPES = ""
+_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+def with_ynn_fusion_types(xla_flags: str, types: str) -> str:
+  """`xla_flags` with its YNNPACK fusion flag (if any) replaced by one of `types`."""
+  kept = [f for f in xla_flags.split() if not f.startswith(_YNN_FLAG)]
+  return " ".join([*kept, _YNN_FLAG + types])
+
+
 def allocator_variants() -> tuple[tuple[str, dict[str, str | None]], ...]:
   """The allocators the "allocators" section compares, in turn, as environment changes of the
-  child process (None: unset). "default" is glibc as a process finds it (the allocator of the
-  baseline step); "glibc-tuned" what the `experiments` commands run with
-  (`bevodom_jax.allocator`); "tcmalloc" preloaded."""
+  child process (None: unset). "default" is glibc as a process finds it and no YNNPACK fusion
+  (`BASELINE_YNN_FUSION_TYPES`): the program before issue 13's work, whose baseline step is the
+  bar's; "glibc-tuned" what the `experiments` commands run with (`bevodom_jax.allocator`);
+  "tcmalloc" preloaded (both with the commands' YNNPACK fusion kinds)."""
   return (("default", {allocator_lib.OPT_OUT_VAR: allocator_lib.OPT_OUT_VALUE,
-                       "GLIBC_TUNABLES": None, "LD_PRELOAD": None}),
+                       "GLIBC_TUNABLES": None, "LD_PRELOAD": None,
+                       "XLA_FLAGS": with_ynn_fusion_types(os.environ.get("XLA_FLAGS", ""),
+                                                          BASELINE_YNN_FUSION_TYPES)}),
           ("glibc-tuned", {"GLIBC_TUNABLES": allocator_lib.GLIBC_TUNABLES, "LD_PRELOAD": None}),
           ("tcmalloc", {"LD_PRELOAD": TCMALLOC_PATH, "GLIBC_TUNABLES": None}))
 
@@ -1306,14 +1321,15 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                   "value": ratio, "value_of_minima": base["min_s"] / row["min_s"],
                   "goal": ">= 3", "met": ratio >= 3.0})
   # The same two steps in fresh processes: the preset's under the allocator the `experiments`
-  # commands set, the baseline's under glibc's defaults (the code before issue 13's work).
+  # commands set, the baseline's under glibc's defaults and no YNNPACK fusion (the program
+  # before issue 13's work).
   allocators = results.get("allocators", {})
   tuned, default = allocators.get("glibc-tuned", {}), allocators.get("default", {})
   if "median_s" in tuned and "baseline_median_s" in default:
     opening = lambda name: name[name.index("["):name.index("]")]  # "[explicit" of a row name
     last_timed = lambda entry: [r for r in entry["runs"] if "median_s" in r][-1]  # not an error
     mine = opening(last_timed(tuned)["name"]) + ", glibc-tuned]"
-    base = opening(last_timed(default)["baseline_name"]) + ", glibc default]"
+    base = opening(last_timed(default)["baseline_name"]) + ", glibc default, no YNNPACK]"
     ratio = default["baseline_median_s"] / tuned["median_s"]
     out.append({"name": f"train step pairs/s {mine} / {base} (B = {tuned['batch']}, fresh "
                         "processes alternating, same run)",

@@ -4,8 +4,9 @@
 
 XLA reads XLA_FLAGS once at start-up, so each flag set runs `bench_train_step` in its own
 interpreter; the sets alternate (A B C .. A B C ..) so that load from other processes hits all of
-them. Every set keeps the YNNPACK-fusion workaround (DESIGN.md "Known backend bugs"). Prints one
-JSON line per run and the median per set with its ratio to the first set.
+them. A set is the YNNPACK fusion kinds (`--xla_cpu_experimental_ynn_fusion_type`; the first
+set's are the commands', DESIGN.md "Known backend bugs") and other flags; `--sets I,J` picks
+some. Prints one JSON line per run and the median per set with its ratio to the first set.
 """
 
 import argparse
@@ -16,10 +17,16 @@ import sys
 
 import numpy as np
 
-BASE = "--xla_cpu_experimental_ynn_fusion_type="
-SETS = ("", "--xla_cpu_use_onednn=true", "--xla_cpu_use_xnnpack=true",
-        "--xla_cpu_enable_concurrency_optimized_scheduler=true",
-        "--xla_cpu_experimental_onednn_custom_call=true")
+COMMANDS_YNN = "individual_dot"  # bevodom_jax.YNN_FUSION_TYPES
+SETS = ((COMMANDS_YNN, ""), ("", ""), ("individual_convolution", ""),
+        ("individual_dot,individual_convolution", ""),
+        (COMMANDS_YNN, "--xla_cpu_enable_concurrency_optimized_scheduler=true"),
+        (COMMANDS_YNN, "--xla_cpu_use_onednn=true"), (COMMANDS_YNN, "--xla_cpu_use_xnnpack=true"),
+        (COMMANDS_YNN, "--xla_cpu_experimental_onednn_custom_call=true"))
+
+
+def _flags(ynn: str, extra: str) -> str:
+  return f"--xla_cpu_experimental_ynn_fusion_type={ynn} {extra}".strip()
 
 
 def _child(budget_s: float) -> None:
@@ -37,27 +44,30 @@ def main() -> None:
   p = argparse.ArgumentParser()
   p.add_argument("--rounds", type=int, default=2)
   p.add_argument("--budget", type=float, default=20.0)
+  p.add_argument("--sets", default=",".join(str(i) for i in range(len(SETS))),
+                  help="indices into SETS, comma-separated (the first is the reference)")
   p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
   args = p.parse_args()
   if args.child:
     _child(args.budget)
     return
-  medians: dict[str, list[float]] = {s: [] for s in SETS}
-  minima: dict[str, list[float]] = {s: [] for s in SETS}
+  sets = [_flags(*SETS[int(i)]) for i in args.sets.split(",")]
+  medians: dict[str, list[float]] = {s: [] for s in sets}
+  minima: dict[str, list[float]] = {s: [] for s in sets}
   for _ in range(args.rounds):
-    for extra in SETS:
-      env = dict(os.environ, XLA_FLAGS=f"{BASE} {extra}".strip())
+    for extra in sets:
+      env = dict(os.environ, XLA_FLAGS=extra)
       done = subprocess.run([sys.executable, __file__, "--child", "--budget", str(args.budget)],
                             env=env, capture_output=True, text=True, check=True)
       row = json.loads(done.stdout.strip().splitlines()[-1])
       medians[extra].append(row["median_s"])
       minima[extra].append(row["min_s"])
-      print(json.dumps({"flags": extra or "(none)", **row}), flush=True)
+      print(json.dumps({"flags": extra, **row}), flush=True)
   # Minima as well: on a shared machine one slow turn moves a median of two turns a lot.
-  first, first_min = float(np.median(medians[SETS[0]])), min(minima[SETS[0]])
-  for extra in SETS:
+  first, first_min = float(np.median(medians[sets[0]])), min(minima[sets[0]])
+  for extra in sets:
     median, fastest = float(np.median(medians[extra])), min(minima[extra])
-    print(f"{extra or '(none)':56s} median {1e3 * median:7.1f} ms ({first / median:.3f} x), "
+    print(f"{extra:96s} median {1e3 * median:7.1f} ms ({first / median:.3f} x), "
           f"min {1e3 * fastest:7.1f} ms ({first_min / fastest:.3f} x the first set)")
 
 
