@@ -1133,7 +1133,7 @@ _YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
 def with_ynn_fusion_types(xla_flags: str, types: str) -> str:
-  """`xla_flags` with its YNNPACK fusion flag (if any) replaced by one of `types`."""
+  """`xla_flags` with its YNNPACK fusion flag (if any) replaced by one that sets `types`."""
   kept = [f for f in xla_flags.split() if not f.startswith(_YNN_FLAG)]
   return " ".join([*kept, _YNN_FLAG + types])
 

@@ -10,7 +10,7 @@ Thunks without an op name are listed by their own name.
 On jax 0.10.2 with the workaround set, most of XLA:CPU's (Eigen) convolutions emit no trace event:
 their time is the gap between the step and the summed thunks, not a line of the table. (Before
 2026-12-24 this script imported jax first, so it traced XLA's default program, whose convs are
-YNNPACK fusions: a different program, 0.82 x the speed of the one the commands run.)
+YNNPACK fusions: a different program; with YNNPACK's convolutions on, the step ran at 0.82 x.)
 """
 
 import argparse
