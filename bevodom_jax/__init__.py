@@ -36,10 +36,10 @@ import sys as _sys
 # correlation and the model build (jax 0.10.2: wrong values under jit, right eagerly; see DESIGN.md
 # "Known backend bugs"). Keep only its single-dot kind (no elementwise or reduce fusions; the
 # train step 1.09 x faster than with none, DESIGN.md) unless the user set the flag; CPU only.
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 YNN_FUSION_TYPES = "individual_dot"
-_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type=" + YNN_FUSION_TYPES
-if "jax" not in _sys.modules and "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get(
-    "XLA_FLAGS", ""):
-  _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _YNN_FLAG).strip()
+if "jax" not in _sys.modules and YNN_FLAG not in _os.environ.get("XLA_FLAGS", ""):
+  _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + YNN_FLAG
+                              + YNN_FUSION_TYPES).strip()
 
 __version__ = "0.1.0"

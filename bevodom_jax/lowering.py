@@ -183,7 +183,8 @@ def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int,
   (flax's `nn.GroupNorm`: mean and E[x^2] - mean^2 in float32, then the per-channel scale and
   bias), written as per-channel sums over the pixels first and the group sums of those [N, C]
   second. flax reduces the [N, H, W, G, C / G] view over three strided axes in one go, which
-  XLA:CPU runs ~2x slower forward + backward (GroupNorm at the `cpu` step's shapes)."""
+  XLA:CPU ran ~2x slower forward + backward (GroupNorm alone at the `cpu` step's shapes, XLA's
+  default flags)."""
   batch, channels = x.shape[0], x.shape[-1]
   if channels % groups:
     raise ValueError(f"group_norm: {channels} channels do not split into {groups} groups")

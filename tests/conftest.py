@@ -5,10 +5,9 @@ import os
 os.environ.setdefault("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in os.environ["XLA_FLAGS"]:
   os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=8"
-# See bevodom_jax/__init__.py: the CPU YNNPACK fusion miscompiles correlation-like expressions;
-# the tests run the fusion kinds the commands run (bevodom_jax.YNN_FUSION_TYPES, kept in step).
-if "xla_cpu_experimental_ynn_fusion_type" not in os.environ["XLA_FLAGS"]:
-  os.environ["XLA_FLAGS"] += " --xla_cpu_experimental_ynn_fusion_type=individual_dot"
+# Importing bevodom_jax (which does not import JAX) sets the YNNPACK fusion kinds the commands run:
+# the CPU YNNPACK fusion miscompiles correlation-like expressions (bevodom_jax/__init__.py).
+import bevodom_jax  # noqa: E402,F401
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import bevodom_jax
 from bevodom_jax import allocator as allocator_lib
 from bevodom_jax import config as config_lib
 from bevodom_jax import correlation as correlation_lib
@@ -1129,13 +1130,12 @@ def _memory(run: _Run) -> None:
 # The YNNPACK fusion kinds of the program before issue 13's work (none; bevodom_jax/__init__.py
 # now keeps its single dots): the "default" child's, so the bar's baseline is that program.
 BASELINE_YNN_FUSION_TYPES = ""
-_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
 def with_ynn_fusion_types(xla_flags: str, types: str) -> str:
   """`xla_flags` with its YNNPACK fusion flag (if any) replaced by one that sets `types`."""
-  kept = [f for f in xla_flags.split() if not f.startswith(_YNN_FLAG)]
-  return " ".join([*kept, _YNN_FLAG + types])
+  kept = [f for f in xla_flags.split() if not f.startswith(bevodom_jax.YNN_FLAG)]
+  return " ".join([*kept, bevodom_jax.YNN_FLAG + types])
 
 
 def allocator_variants() -> tuple[tuple[str, dict[str, str | None]], ...]:

@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-COMMANDS_YNN = "individual_dot"  # bevodom_jax.YNN_FUSION_TYPES
+from bevodom_jax import YNN_FLAG, YNN_FUSION_TYPES as COMMANDS_YNN  # no JAX import
 SETS = ((COMMANDS_YNN, ""), ("", ""), ("individual_convolution", ""),
         ("individual_dot,individual_convolution", ""),
         (COMMANDS_YNN, "--xla_cpu_enable_concurrency_optimized_scheduler=true"),
@@ -26,7 +26,7 @@ SETS = ((COMMANDS_YNN, ""), ("", ""), ("individual_convolution", ""),
 
 
 def _flags(ynn: str, extra: str) -> str:
-  return f"--xla_cpu_experimental_ynn_fusion_type={ynn} {extra}".strip()
+  return f"{YNN_FLAG}{ynn} {extra}".strip()
 
 
 def _child(budget_s: float) -> None:
