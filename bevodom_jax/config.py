@@ -189,6 +189,10 @@ class CorrelationConfig:
   # "centre" (per channel minus its mean over the occupied cells; cells no frustum point reached
   # set to 0, also after a BEV conv), "centre_l2" (centre, then l2).
   feature_norm: str = "none"
+  # The correlation's form (`bevodom_jax/correlation.py`; same result): "auto" (the backend's
+  # `FASTEST_IMPL`, measured at the paper's shapes), "slice", "banded" or "roll". Which is fastest
+  # depends on the shape as well (the CPU presets set "slice"; DESIGN.md "Kernel defaults").
+  impl: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -50,6 +50,15 @@ def default_impl(backend: str | None = None) -> str:
   return FASTEST_IMPL.get(backend or jax.default_backend(), DEFAULT_IMPL)
 
 
+def resolve_impl(impl: str) -> str:
+  """`model.correlation.impl` -> a form of IMPLS ("auto": `default_impl()`)."""
+  if impl == "auto":
+    return default_impl()
+  if impl not in IMPLS:
+    raise ValueError(f"model.correlation.impl: expected \"auto\" or one of {IMPLS}, got {impl!r}")
+  return impl
+
+
 def _check(name: str, f1, f2, max_shift: int, impl: str) -> None:
   if f1.ndim != 4 or f1.shape != f2.shape:
     raise ValueError(f"correlation.{name}: expected f1, f2 of equal shape [B, X, Y, C], got "

@@ -98,11 +98,17 @@ def test_targets_from_rows():
           {"kernel": "correlation", "variant": "slice", "where": "crop+halo", "mode": "fwd+bwd",
            "median_s": 0.03, "min_s": 0.03},
           {"kernel": "correlation", "variant": "banded", "where": "crop+halo", "mode": "fwd+bwd",
-           "median_s": 0.01, "min_s": 0.01}]
+           "median_s": 0.01, "min_s": 0.01},
+          {"kernel": "correlation", "variant": "slice", "where": "crop+halo cpu",
+           "mode": "fwd+bwd", "median_s": 0.026, "min_s": 0.024},
+          {"kernel": "correlation", "variant": "banded", "where": "crop+halo cpu",
+           "mode": "fwd+bwd", "median_s": 0.02, "min_s": 0.02}]
   results = {"machine": {"backend": "cpu"}, "config": "cpu", "kernels": rows,
              "limits": {"gemm": {"flop_per_s": 1e11}, "bandwidth": {"bytes_per_s": 1e10}},
              "defaults": {"lift_splat": {"configured": "matmul"},
-                          "correlation": {"configured": "slice", "fastest_crop": "banded"}},
+                          "correlation": {"configured": "slice", "fastest_crop": "banded"},
+                          "correlation_preset": {"config": "cpu", "where": "crop+halo cpu",
+                                                 "configured": "slice", "fastest": "banded"}},
              "memory": {"config": "paper", "batch": 16, "backend": "cpu", "peak_bytes": 81e9}}
   results["stages"] = [{"variant": "encoder", "lowering": "explicit", "fraction_of_gemm": 0.75},
                        {"variant": "encoder", "lowering": "xla", "fraction_of_gemm": 0.5}]
@@ -122,6 +128,9 @@ def test_targets_from_rows():
   assert by_goal["<= 4"]["value"] == pytest.approx(2.0) and by_goal["<= 4"]["met"]
   assert by_goal["<= 2"]["value"] == pytest.approx(3.0) and not by_goal["<= 2"]["met"]
   assert not by_goal["<= 80 GB"]["met"]
+  preset = by_goal["<= 1.25"]  # the preset's configured form at its own shape, 1.3 x slower
+  assert "cpu preset's shape [slice" in preset["name"] and not preset["met"]
+  assert preset["value"] == pytest.approx(1.3) and preset["value_of_minima"] == pytest.approx(1.2)
   assert benchmark.fastest_variant(rows, "correlation", where="crop+halo") == "banded"
 
 
@@ -289,13 +298,20 @@ def test_cli_rejects_bad_flags():
 
 
 def test_baseline_step_is_plain_xla_without_frame_sharing():
-  """The speed-up's baseline: `model.lowering=xla`, `data.pair_chain_length=1`; none when the
-  preset already is that."""
+  """The speed-up's baseline: `model.lowering=xla`, `model.correlation.impl=auto`,
+  `data.pair_chain_length=1`; none when the preset already is that. Row labels name a set
+  correlation form."""
   import dataclasses
   cfg = presets.get_config("cpu")
+  assert cfg.model.correlation.impl == "slice"
   chained = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, pair_chain_length=4))
   base = benchmark.baseline_step_config(chained)
   assert base.model.lowering == "xla" and base.data.pair_chain_length == 1
+  assert base.model.correlation.impl == "auto"
   assert base.model.encoder == cfg.model.encoder and base.train == cfg.train
-  plain = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, lowering="xla"))
+  assert benchmark._step_label(chained) == "explicit, slice correlation, chains of 4"
+  assert benchmark._step_label(base) == "xla"
+  plain = dataclasses.replace(cfg, model=benchmark.baseline_model_config(cfg.model))
   assert benchmark.baseline_step_config(plain) is None
+  only_lowering = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, lowering="xla"))
+  assert benchmark.baseline_step_config(only_lowering) is not None

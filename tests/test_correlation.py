@@ -105,6 +105,49 @@ def test_default_impl_gradient_real_shape(fn_name, shape):
   np.testing.assert_allclose(np.sum(d2 * h2), np.sum(g * twin(f1, h2, 3)) / scale, rtol=1e-4)
 
 
+def test_cpu_preset_form_real_shape_forward_and_backward():
+  """The form and shapes the `cpu` presets train with (`model.correlation.impl`: 8 pairs of
+  48 x 64 crops with a 3-cell halo, 32 channels), under jit, against the loop twin: values, and
+  both gradients by bilinearity."""
+  from experiments.configs import kitti as presets
+  cfg = presets.get_config("cpu").model
+  impl = correlation.resolve_impl(cfg.correlation.impl)
+  r = cfg.correlation.max_shift
+  shape = (8, cfg.lss.crop_shape[0] + 2 * r, cfg.lss.crop_shape[1] + 2 * r,
+           cfg.lss.context_channels)
+  f1, f2 = _maps(14, shape)
+  h1, h2 = _maps(15, shape)
+  fn = jax.jit(lambda a, b: correlation.halo_correlation(a, b, r, impl=impl))
+  want = ref.halo_correlation(f1, f2, r)
+  np.testing.assert_allclose(np.asarray(fn(f1, f2)), want, rtol=1e-5, atol=1e-4)
+  g = np.random.default_rng(16).standard_normal(want.shape).astype(np.float32)
+  d1, d2 = (np.asarray(d, np.float64)
+            for d in jax.jit(jax.grad(lambda a, b: jnp.sum(fn(a, b) * g), (0, 1)))(f1, f2))
+  np.testing.assert_allclose(np.sum(d1 * h1), np.sum(g * ref.halo_correlation(h1, f2, r)),
+                             rtol=1e-4)
+  np.testing.assert_allclose(np.sum(d2 * h2), np.sum(g * ref.halo_correlation(f1, h2, r)),
+                             rtol=1e-4)
+
+
+def test_resolve_impl():
+  assert correlation.resolve_impl("auto") == correlation.default_impl()
+  assert correlation.resolve_impl("banded") == "banded"
+  with pytest.raises(ValueError, match="model.correlation.impl"):
+    correlation.resolve_impl("fft")
+  # The model reads the key: every form gives the same correlation, a bad one names the key.
+  import dataclasses
+  from bevodom_jax import config as config_lib
+  from bevodom_jax.models import bevodom
+  bev = np.random.default_rng(17).standard_normal((4, 10, 12, 4)).astype(np.float32)
+  outs = [np.asarray(bevodom.correlate_pairs(
+      dataclasses.replace(config_lib.CorrelationConfig(max_shift=2), impl=impl), bev)[0])
+      for impl in ("auto", *correlation.IMPLS)]
+  for out in outs[1:]:
+    np.testing.assert_allclose(out, outs[0], rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="model.correlation.impl"):
+    bevodom.correlate_pairs(dataclasses.replace(config_lib.CorrelationConfig(), impl="fft"), bev)
+
+
 @pytest.mark.parametrize("impl", IMPLS)
 def test_correlation_gradients(impl):
   f1, f2 = _maps(9, (2, 5, 4, 3))

@@ -465,14 +465,17 @@ def correlation_parity(max_shift: int, *, seed: int = 0) -> dict[str, dict[str, 
 
 
 def bench_correlation(*, pairs: int, channels: int, max_shift: int, crop_shape, grid_shape,
-                      budget_s: float, parity: dict[str, dict] | None = None) -> list[dict]:
+                      budget_s: float, parity: dict[str, dict] | None = None,
+                      crop_where: str = "crop+halo") -> list[dict]:
   """Forward and forward + backward of every correlation form on the full grid (zero padding,
-  `local_correlation`) and on the crop with its r-cell halo (`halo_correlation`)."""
+  `local_correlation`; skipped when `grid_shape` is None) and on the crop with its r-cell halo
+  (`halo_correlation`; rows with `where=crop_where`)."""
   r = max_shift
   rng = np.random.default_rng(11)
-  cases = (("full", "local_correlation", (pairs, *grid_shape, channels)),
-           ("crop+halo", "halo_correlation",
-            (pairs, crop_shape[0] + 2 * r, crop_shape[1] + 2 * r, channels)))
+  cases = ((("full", "local_correlation", (pairs, *grid_shape, channels)),)
+           if grid_shape is not None else ()) + (
+      (crop_where, "halo_correlation",
+       (pairs, crop_shape[0] + 2 * r, crop_shape[1] + 2 * r, channels)),)
   rows = []
   for where, fn_name, shape in cases:
     f1 = jnp.asarray(rng.standard_normal(shape).astype(np.float32))
@@ -938,6 +941,18 @@ def _kernels(run: _Run) -> None:
                             channels=lss_cfg.context_channels, max_shift=r,
                             crop_shape=lss_cfg.crop_shape, grid_shape=lss_cfg.grid_shape,
                             budget_s=opts.budget_s, parity=corr_parity)
+  # The correlation again at the preset's own shapes (its batch of pairs, channels and crop),
+  # where `model.correlation.impl` is chosen: which form is fastest depends on the shape.
+  pcfg = run.cfg
+  preset_where = f"crop+halo {opts.config}"
+  measure_preset = (pcfg.model.correlation.halo and opts.config != opts.kernel_config
+                    and pcfg.model.correlation.max_shift == r)
+  if measure_preset:
+    rows += bench_correlation(pairs=pcfg.train.batch_size,
+                              channels=pcfg.model.lss.context_channels, max_shift=r,
+                              crop_shape=pcfg.model.lss.crop_shape, grid_shape=None,
+                              budget_s=opts.budget_s, parity=corr_parity,
+                              crop_where=preset_where)
   rows = [row if row.get("skipped") else run.place(row) for row in rows]
   results["kernels"] = rows
   where = "crop+halo" if halo else "full"
@@ -949,6 +964,11 @@ def _kernels(run: _Run) -> None:
                           rows, "correlation", where="crop+halo"),
                       "fastest_full": fastest_variant(rows, "correlation", where="full"),
                       "model_uses": where}}
+  if measure_preset:
+    results["defaults"]["correlation_preset"] = {
+        "config": opts.config, "where": preset_where,
+        "configured": correlation_lib.resolve_impl(pcfg.model.correlation.impl),
+        "fastest": fastest_variant(rows, "correlation", where=preset_where)}
   log(format_table(rows))
 
 
@@ -971,39 +991,52 @@ def _stages(run: _Run) -> None:
   for impl, res in composition.items():
     run.log(f"  stages with correlation[{impl}] == full model: {res['ok']}")
   stage_rows = []
-  for model_cfg in _with_baseline_lowering(cfg.model):
+  for model_cfg in _with_baseline_model(cfg.model):
     lowering = lowering_lib.resolve(model_cfg.lowering)
     for row in bench_stages(chain, model_stages(model_cfg, cfg.data.image_hw),
                             budget_s=run.opts.budget_s, taken_branch=run.fast):
-      stage_rows.append(run.place(dict(row, name=f"{row['name']} [{lowering}]",
+      stage_rows.append(run.place(dict(row, name=f"{row['name']} [{_model_label(model_cfg)}]",
                                        lowering=lowering)))
   run.results["stages"] = stage_rows
   run.log(format_table(stage_rows))
 
 
-def _with_baseline_lowering(model_cfg: config_lib.ModelConfig) -> list[config_lib.ModelConfig]:
-  """`[model_cfg]`, and the same model with `lowering="xla"` (the plain ops) when `model_cfg`
-  resolves to another form; the variables are the same for both."""
-  if lowering_lib.resolve(model_cfg.lowering) == "xla":
-    return [model_cfg]
-  return [model_cfg, dataclasses.replace(model_cfg, lowering="xla")]
+def _with_baseline_model(model_cfg: config_lib.ModelConfig) -> list[config_lib.ModelConfig]:
+  """`[model_cfg]`, and `baseline_model_config(model_cfg)` when that differs; the variables are
+  the same for both."""
+  base = baseline_model_config(model_cfg)
+  return [model_cfg] if _model_label(base) == _model_label(model_cfg) else [model_cfg, base]
 
 
 # The chain length of the frame-sharing row the train section adds to a preset without it.
 SHARING_ROW_CHAIN = 4
 
 
+def baseline_model_config(model_cfg: config_lib.ModelConfig) -> config_lib.ModelConfig:
+  """The model of the baseline (issue 13): the plain XLA ops and the backend's correlation form
+  (`model.lowering="xla"`, `model.correlation.impl="auto"`); the variables are the same."""
+  return dataclasses.replace(model_cfg, lowering="xla", correlation=dataclasses.replace(
+      model_cfg.correlation, impl="auto"))
+
+
 def baseline_step_config(cfg: config_lib.Config) -> config_lib.Config | None:
-  """The train step the speed-up is measured against (issue 13): the plain XLA ops and no frame
-  sharing (`model.lowering="xla"`, `data.pair_chain_length=1`); None when `cfg` is that."""
-  base = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, lowering="xla"),
+  """The train step the speed-up is measured against (issue 13): `baseline_model_config` and no
+  frame sharing (`data.pair_chain_length=1`); None when `cfg` is that."""
+  base = dataclasses.replace(cfg, model=baseline_model_config(cfg.model),
                              data=dataclasses.replace(cfg.data, pair_chain_length=1))
   return None if _step_label(base) == _step_label(cfg) else base
 
 
+def _model_label(model_cfg: config_lib.ModelConfig) -> str:
+  """"<lowering>", then ", <form> correlation" when `model.correlation.impl` is set."""
+  label = lowering_lib.resolve(model_cfg.lowering)
+  impl = model_cfg.correlation.impl
+  return label if impl == "auto" else f"{label}, {impl} correlation"
+
+
 def _step_label(cfg: config_lib.Config) -> str:
-  """"<lowering>" or "<lowering>, chains of L" for the row names."""
-  label = lowering_lib.resolve(cfg.model.lowering)
+  """`_model_label`, then ", chains of L" with frame sharing, for the row names."""
+  label = _model_label(cfg.model)
   chain = cfg.data.pair_chain_length
   return label if chain == 1 else f"{label}, chains of {chain}"
 
@@ -1290,6 +1323,17 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
       out.append({"name": f"correlation crop fwd+bwd [{impl}, default] / fastest [{fastest}]",
                   "value": ratio, "value_of_minima": mine["min_s"] / best["min_s"],
                   "goal": "<= 2", "met": ratio <= 2.0})
+    preset = defaults.get("correlation_preset")
+    if preset:
+      mine, best = (row_of("correlation", preset[k], where=preset["where"])
+                    for k in ("configured", "fastest"))
+      if mine and best:
+        ratio = mine["median_s"] / best["median_s"]
+        out.append({"name": f"correlation crop fwd+bwd at the {preset['config']} preset's shape "
+                            f"[{preset['configured']}, model.correlation.impl] / fastest "
+                            f"[{preset['fastest']}]",
+                    "value": ratio, "value_of_minima": mine["min_s"] / best["min_s"],
+                    "goal": "<= 1.25", "met": ratio <= 1.25})
   cpu = results["machine"]["backend"] == "cpu"
   # Goals of issue 13 (README "Benchmarks"), on the preset's own rows: its encoder stage, its
   # step at its batch (the alternating one), the ratio to the baseline timed alongside it.

@@ -100,7 +100,7 @@ def correlate_pairs(corr_cfg: config_lib.CorrelationConfig, bev: jax.Array,
     corr_cfg: `model.correlation` (max_shift, halo, normalize).
     bev: f32[2B, X', Y', C], row 2b + t = frame t of pair b (X' = X + 2 r with the halo).
     occupied: optional f32[2B, X', Y', 1], 1 where a cell pooled a frustum point.
-    impl: the correlation form (`correlation.IMPLS`; None: `correlation.default_impl()`).
+    impl: the correlation form (`correlation.IMPLS`; None: `corr_cfg.impl`).
   Returns:
     (corr f32[B, X, Y, (2r + 1)^2] (/ C with corr_cfg.normalize), corr_valid f32[B, X, Y, K]: 1
     where both cells of the shift are occupied; None without `occupied`).
@@ -108,6 +108,7 @@ def correlate_pairs(corr_cfg: config_lib.CorrelationConfig, bev: jax.Array,
   if bev.ndim != 4 or bev.shape[0] % 2:
     raise ValueError(f"correlate_pairs: expected bev f32[2B, X', Y', C], got {bev.shape}")
   r = corr_cfg.max_shift
+  impl = correlation_lib.resolve_impl(corr_cfg.impl if impl is None else impl)
   correlate = (correlation_lib.halo_correlation if corr_cfg.halo
                else correlation_lib.local_correlation)
   pairs = bev.astype(jnp.float32).reshape(-1, 2, *bev.shape[1:])  # [B, 2, X', Y', C]
