@@ -191,7 +191,8 @@ class CorrelationConfig:
   feature_norm: str = "none"
   # The correlation's form (`bevodom_jax/correlation.py`; same result): "auto" (the backend's
   # `FASTEST_IMPL`, measured at the paper's shapes), "slice", "banded" or "roll". Which is fastest
-  # depends on the shape as well (the CPU presets set "slice"; DESIGN.md "Kernel defaults").
+  # depends on the shape as well (the CPU presets set "slice"; DESIGN.md "Benchmarks and kernel
+  # defaults").
   impl: str = "auto"
 
 

@@ -63,8 +63,9 @@ def _compact_model(m: config_lib.ModelConfig) -> config_lib.ModelConfig:
              crop_x0=64, crop_y0=32, crop_shape=(48, 64), depth_prior="ground"),
       # Centred, L2-normalised cells: a cosine correlation that does not peak at zero shift.
       # The "slice" form: at these shapes (8 pairs, 54 x 70 x 32 with the halo) its forward +
-      # backward on XLA:CPU took ~0.6 x the "banded" form's (faster at the paper's 80 channels),
-      # the train step 1.06-1.10 x (DESIGN.md "Kernel defaults").
+      # backward on XLA:CPU took 0.6-0.9 x the "banded" form's ("banded" is faster at the
+      # paper's 80 channels), the train step 1.06-1.10 x (DESIGN.md "Benchmarks and kernel
+      # defaults").
       correlation=_r(m.correlation, bev_conv_channels=32, feature_norm="centre_l2", impl="slice"),
       decoder=_r(m.decoder, conv_channels=(64, 64, 128, 128), conv_strides=(1, 2, 2, 2),
                  input_batchnorm=False, mlp_width=256, head_width=64,
