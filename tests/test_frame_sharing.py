@@ -49,18 +49,27 @@ def test_chain_frames_index_the_pairs():
   assert one[0].shape == (12, 2, 3, 3) and one[3] is None
 
 
-def _small_cpu_config(form: str = "jit"):
+def _small_cpu_config(form: str = "jit", refine: bool = False):
+  """The `cpu` preset at a small image size. Without the refinement stage by default: it
+  resamples frame t+1's BEV at the floor() of the first pose (held fixed), so a rounding-level
+  change of that pose can move a sample to the next cell. Any two programs of the same function
+  then differ there: with it, the gradients of the "slice", "roll" and "banded" correlations
+  differed by up to 1e-2 (gradient norm ~1300) even without frame sharing; without it by 3e-5."""
   base = presets.get_config("cpu")
   return dataclasses.replace(
       base, data=dataclasses.replace(base.data, image_hw=(48, 160)),
+      model=dataclasses.replace(base.model, decoder=dataclasses.replace(
+          base.model.decoder, refine=refine)),
       train=dataclasses.replace(base.train, batch_size=8, step_form=form))
 
 
-def test_chained_loss_and_gradients_equal_the_unshared_ones():
+@pytest.mark.parametrize("refine", [False, True])
+def test_chained_loss_and_gradients_equal_the_unshared_ones(refine):
   """The `cpu` preset's network (GroupNorm) at a small image size, on a chained batch: loss,
   pose and every parameter gradient with chain_length 4 equal those with every frame encoded
-  (gradients on the scale of the largest: some are zero up to rounding)."""
-  cfg = _small_cpu_config()
+  (gradients on the scale of the largest: some are zero up to rounding). With the refinement
+  stage, loss and pose only (`_small_cpu_config`)."""
+  cfg = _small_cpu_config(refine=refine)
   batch = _chained_batch(cfg, 2, 4)
   model = models.build_model(cfg.model)
   variables = jax.jit(lambda key: model.init(key, batch["images"], batch["K"],
@@ -81,6 +90,8 @@ def test_chained_loss_and_gradients_equal_the_unshared_ones():
   np.testing.assert_allclose(float(v4), float(v1), rtol=1e-5)
   np.testing.assert_allclose(np.asarray(pose4["xy"]), np.asarray(pose1["xy"]), rtol=1e-5,
                              atol=1e-6)
+  if refine:
+    return
   scale = max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(g1))
   for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g1), jax.tree.leaves(g4)):
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5 * scale,
@@ -91,7 +102,8 @@ def test_chained_loss_and_gradients_equal_the_unshared_ones():
 @pytest.mark.parametrize("form", ["jit", "shard_map"])
 def test_chained_train_step_reports_the_unshared_loss(form):
   """The train step passes `data.pair_chain_length` to the model: the same loss and gradient
-  norm as without sharing (under jit and under shard_map)."""
+  norm as without sharing (under jit and under shard_map; without the refinement stage, see
+  `_small_cpu_config`)."""
   cfg = _small_cpu_config(form)
   mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
   batch = sharding_lib.host_to_global(_chained_batch(cfg, 2, 4), mesh, 8)
