@@ -1,5 +1,6 @@
 """bevodom_jax.correlation against the NumPy twin (bevodom_jax/reference/correlation.py) under jit."""
 
+import dataclasses
 import functools
 
 import jax
@@ -8,8 +9,11 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+from bevodom_jax import config as config_lib
 from bevodom_jax import correlation, geometry, lss
+from bevodom_jax.models import bevodom
 from bevodom_jax.reference import correlation as ref
+from experiments.configs import kitti as presets
 
 IMPLS = ("slice", "roll")
 
@@ -109,7 +113,6 @@ def test_cpu_preset_form_real_shape_forward_and_backward():
   """The form and shapes the `cpu` presets train with (`model.correlation.impl`: 8 pairs of
   48 x 64 crops with a 3-cell halo, 32 channels), under jit, against the loop twin: values, and
   both gradients by bilinearity."""
-  from experiments.configs import kitti as presets
   cfg = presets.get_config("cpu").model
   impl = correlation.resolve_impl(cfg.correlation.impl)
   r = cfg.correlation.max_shift
@@ -135,9 +138,6 @@ def test_resolve_impl():
   with pytest.raises(ValueError, match="model.correlation.impl"):
     correlation.resolve_impl("fft")
   # The model reads the key: every form gives the same correlation, a bad one names the key.
-  import dataclasses
-  from bevodom_jax import config as config_lib
-  from bevodom_jax.models import bevodom
   bev = np.random.default_rng(17).standard_normal((4, 10, 12, 4)).astype(np.float32)
   outs = [np.asarray(bevodom.correlate_pairs(
       dataclasses.replace(config_lib.CorrelationConfig(max_shift=2), impl=impl), bev)[0])

@@ -472,10 +472,10 @@ def bench_correlation(*, pairs: int, channels: int, max_shift: int, crop_shape, 
   (`halo_correlation`; rows with `where=crop_where`)."""
   r = max_shift
   rng = np.random.default_rng(11)
-  cases = ((("full", "local_correlation", (pairs, *grid_shape, channels)),)
-           if grid_shape is not None else ()) + (
-      (crop_where, "halo_correlation",
-       (pairs, crop_shape[0] + 2 * r, crop_shape[1] + 2 * r, channels)),)
+  cases = [] if grid_shape is None else [("full", "local_correlation",
+                                           (pairs, *grid_shape, channels))]
+  cases.append((crop_where, "halo_correlation",
+                (pairs, crop_shape[0] + 2 * r, crop_shape[1] + 2 * r, channels)))
   rows = []
   for where, fn_name, shape in cases:
     f1 = jnp.asarray(rng.standard_normal(shape).astype(np.float32))
