@@ -134,6 +134,31 @@ def test_targets_from_rows():
   assert benchmark.fastest_variant(rows, "correlation", where="crop+halo") == "banded"
 
 
+def test_roofline_targets():
+  """The two report rows that read the step against the memory and FLOP roofs of its run."""
+  own = {"name": "train_step B=8 devices=1 [explicit]", "batch": 8, "devices": 1,
+         "lowering": "explicit", "median_s": 0.25, "min_s": 0.2, "pairs_per_s": 32.0,
+         "fraction_of_gemm": 0.24, "flops": 6e9, "bytes_accessed": 2e9}
+  base = {"name": "train_step B=8 devices=1 [xla]", "batch": 8, "devices": 1, "baseline": True,
+          "lowering": "xla", "median_s": 0.5, "min_s": 0.4, "pairs_per_s": 16.0}
+  runs = [{"name": "train_step B=8 devices=1 [explicit] (alternating)", "median_s": 0.3,
+           "baseline_name": "train_step B=8 devices=1 [xla]", "baseline_median_s": 0.9}]
+  results = {"machine": {"backend": "cpu"}, "config": "cpu", "train": [own, base],
+             "limits": {"gemm": {"flop_per_s": 1e11}, "bandwidth": {"bytes_per_s": 1e10}},
+             "allocators": {"glibc-tuned": {"batch": 8, "median_s": 0.3, "min_s": 0.28,
+                                            "runs": runs},
+                            "default": {"baseline_median_s": 0.9, "baseline_min_s": 0.8,
+                                        "runs": runs}}}
+  by_name = {t["name"]: t for t in benchmark.targets(results)}
+  memory = by_name["train step (cpu, B = 8) median / (XLA's bytes accessed / bandwidth)"]
+  assert memory["value"] == pytest.approx(0.25 / 0.2) and memory["met"] is None
+  need = by_name["train step FLOP/s / GEMM FLOP/s that 3 x [xla, glibc default, no YNNPACK] "
+                 "would take (B = 8)"]
+  assert need["value"] == pytest.approx(3 * 6e9 / 0.9 / 1e11) and need["met"] is None
+  fresh = [t for t in by_name.values() if "fresh processes" in t["name"]]
+  assert len(fresh) == 1 and fresh[0]["value"] == pytest.approx(3.0) and fresh[0]["met"]
+
+
 @pytest.mark.slow
 def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   fake_tcmalloc = tmp_path / "libtcmalloc_minimal.so.4"  # only passed to the fake runner

@@ -1351,6 +1351,14 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                           f"{row.get('lowering', 'xla')}) FLOP/s / GEMM FLOP/s",
                   "value": row["fraction_of_gemm"], "goal": ">= 0.35 (CPU)",
                   "met": row["fraction_of_gemm"] >= 0.35 if cpu else None})
+    if row.get("bytes_accessed") and row.get("median_s") and bandwidth:
+      # The memory roofline beside the FLOP one: XLA's byte count over the copy bandwidth of
+      # the same run. It counts every fusion's operands in full, re-reads served from cache
+      # included, so it is no hard floor (values below 1 occur), only the other roof to read.
+      roof_s = row["bytes_accessed"] / bandwidth
+      out.append({"name": f"train step ({results['config']}, B = {row['batch']}) median / "
+                          "(XLA's bytes accessed / bandwidth)",
+                  "value": row["median_s"] / roof_s, "goal": "report", "met": None})
   for base in [r for r in train_rows if r.get("baseline")][:1]:
     # The preset's own step at the baseline's batch, timed in alternation with it (the last
     # such row before it).
@@ -1379,6 +1387,14 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                         "processes alternating, same run)",
                 "value": ratio, "value_of_minima": default["baseline_min_s"] / tuned["min_s"],
                 "goal": ">= 3", "met": ratio >= 3.0})
+    # What that bar asks of the FLOP rate: the preset's FLOPs per step done in a third of the
+    # baseline's step time, as a fraction of the GEMM rate of the same run.
+    flops = [r["flops"] for r in own if r["batch"] == tuned["batch"] and r.get("flops")]
+    if flops and peak:
+      need = 3.0 * flops[-1] / default["baseline_median_s"] / peak
+      out.append({"name": f"train step FLOP/s / GEMM FLOP/s that 3 x {base} would take "
+                          f"(B = {tuned['batch']})", "value": need, "goal": "report",
+                  "met": None})
   memory = results.get("memory")
   if memory and memory.get("peak_bytes"):
     out.append({"name": f"{memory['config']} train step B = {memory['batch']} peak memory (GB, "
