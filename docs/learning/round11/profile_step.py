@@ -76,35 +76,35 @@ def main() -> None:
         step()
     with gzip.open(glob.glob(f"{trace_dir}/**/*.json.gz", recursive=True)[0]) as f:
       events = json.load(f)
-  events = events["traceEvents"] if isinstance(events, dict) else events
+  thunks = _thunks(events["traceEvents"] if isinstance(events, dict) else events)
   by_part = collections.Counter()
-  for e in events:
-    name = e.get("name", "")
-    if e.get("ph") != "X" or name.startswith(("ThunkExecutor", "$")):
-      continue
+  for name, us in thunks:
     op = op_names.get(name)
     if op is None:
-      by_part[f"(no op name) {name}"] += e.get("dur", 0)
+      by_part[f"(no op name) {name}"] += us
       continue
     parts = [q for q in op.split("/") if not q.startswith(("jit(", "jvp(", "transpose("))]
-    by_part[("bwd " if "transpose(" in op else "fwd ") + "/".join(parts[:3])] += e.get("dur", 0)
+    by_part[("bwd " if "transpose(" in op else "fwd ") + "/".join(parts[:3])] += us
   if args.by_kind:
-    _print_by_kind(events, compiled.as_text(), args.top)
+    _print_by_kind(thunks, compiled.as_text(), args.top)
   total = sum(by_part.values())
   print(f"thunks: {total / STEPS / 1e3:.1f} ms per step (summed; they may overlap)")
   for part, us in by_part.most_common(args.top):
     print(f"{us / STEPS / 1e3:8.2f} ms  {part}")
 
 
-def _print_by_kind(events, hlo_text: str, top: int) -> None:
+def _thunks(events) -> list[tuple[str, float]]:
+  """(name, microseconds) of each thunk's complete event (not the executor's own)."""
+  return [(e.get("name", ""), e.get("dur", 0)) for e in events
+          if e.get("ph") == "X" and not e.get("name", "").startswith(("ThunkExecutor", "$"))]
+
+
+def _print_by_kind(thunks, hlo_text: str, top: int) -> None:
   """Milliseconds per step by thunk kind, then the costliest reduce-windows with their operands."""
   by_kind, by_thunk = collections.Counter(), collections.Counter()
-  for e in events:
-    name = e.get("name", "")
-    if e.get("ph") != "X" or name.startswith(("ThunkExecutor", "$")):
-      continue
-    by_kind[re.sub(r"[.\d]+$", "", name)] += e.get("dur", 0)
-    by_thunk[name] += e.get("dur", 0)
+  for name, us in thunks:
+    by_kind[re.sub(r"[.\d]+$", "", name)] += us
+    by_thunk[name] += us
   print("by thunk kind:")
   for kind, us in by_kind.most_common(top):
     print(f"{us / STEPS / 1e3:8.2f} ms  {kind}")
