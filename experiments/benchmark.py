@@ -12,7 +12,9 @@ splats and correlation forms, parity-checked before timing, at the `--kernel-con
 stages (the model's own: image encoder + depth distribution, lift-splat + BEV conv, correlation,
 decoder, and the refinement where the preset has it), inference (frames/s), predict (`experiments.predict`'s per-frame path on synthetic
 KITTI-size PNGs: frames/s end to end incl. decode, and model only), train (pairs/s), scaling
-(train step vs `--batch` values and vs 1, 2, 4, .. `--devices`), memory (`--memory-config` train
+(train step vs `--batch` values and vs 1, 2, 4, .. `--devices`), convs (every convolution and
+matmul of the train step timed alone at its shape, summed: what the step would take if nothing
+else cost anything), memory (`--memory-config` train
 step at `--memory-batch`, shape-only compile), allocators (Linux CPU: the train section in
 fresh processes with glibc's default malloc, with the tunables the `experiments` commands set
 (`bevodom_jax.allocator`) and with tcmalloc preloaded, in alternating turns).
@@ -47,8 +49,8 @@ if __name__ == "__main__":
 from bevodom_jax import io_utils
 from experiments.configs import kitti as presets
 
-_SECTIONS = ("limits", "kernels", "stages", "inference", "predict", "train", "scaling", "memory",
-             "allocators")
+_SECTIONS = ("limits", "kernels", "stages", "inference", "predict", "train", "scaling", "convs",
+             "memory", "allocators")
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -148,7 +148,8 @@ def test_roofline_targets():
              "allocators": {"glibc-tuned": {"batch": 8, "median_s": 0.3, "min_s": 0.28,
                                             "runs": runs},
                             "default": {"baseline_median_s": 0.9, "baseline_min_s": 0.8,
-                                        "runs": runs}}}
+                                        "runs": runs}},
+             "train_convs": {"batch": 8, "count": 40, "seconds": 0.2}}
   by_name = {t["name"]: t for t in benchmark.targets(results)}
   memory = by_name["train step (cpu, B = 8) median / (XLA's bytes accessed / bandwidth)"]
   assert memory["value"] == pytest.approx(0.25 / 0.2) and memory["met"] is None
@@ -157,6 +158,41 @@ def test_roofline_targets():
   assert need["value"] == pytest.approx(3 * 6e9 / 0.9 / 1e11) and need["met"] is None
   fresh = [t for t in by_name.values() if "fresh processes" in t["name"]]
   assert len(fresh) == 1 and fresh[0]["value"] == pytest.approx(3.0) and fresh[0]["met"]
+  convs = by_name["train step's convolutions + matmuls alone (40, each timed in isolation, "
+                  "summed) / the step's median (B = 8)"]
+  assert convs["value"] == pytest.approx(0.2 / 0.25) and convs["met"] is None
+  floor = by_name["train step's convolutions + matmuls alone / the step time that 3 x [xla, "
+                  "glibc default, no YNNPACK] would take (B = 8)"]
+  assert floor["value"] == pytest.approx(0.2 / (0.9 / 3)) and floor["met"] is None
+
+
+def test_live_convs_and_dots_counts_what_runs():
+  """Dead convolutions are not counted (the primal conv `jax.vjp` traces inside a custom
+  backward), nested jaxprs count once per call, and control flow around them is named."""
+  x, w = jnp.ones((2, 8, 8, 3)), jnp.ones((3, 3, 3, 4))
+  conv = lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), "SAME",
+                                                   dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  inner = jax.jit(lambda a: a @ a)
+
+  def f(x, w):
+    dead = conv(x, w)  # noqa: F841  (never used)
+    m = x.reshape(-1, 3)[:3]
+    return jnp.sum(conv(x, w)) + jnp.sum(inner(m)) + jnp.sum(inner(m + 1.0))
+
+  counts, eqns, control = benchmark.live_convs_and_dots(jax.make_jaxpr(f)(x, w))
+  by_primitive = {}
+  for (name, _, _), n in counts.items():
+    by_primitive[name] = by_primitive.get(name, 0) + n
+  assert by_primitive == {"conv_general_dilated": 1, "dot_general": 2} and not control
+  assert all(eqns[k].primitive.name == k[0] for k in counts)
+  # The custom backward of the replicate-padded conv traces its primal VALID conv: dropped.
+  grad = jax.grad(lambda x, w: jnp.sum(lowering.conv_replicate_padded(
+      x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))), (0, 1))
+  counts, _, _ = benchmark.live_convs_and_dots(jax.make_jaxpr(grad)(x, w))
+  # The backward: one input-gradient and one kernel-gradient conv; the forward is not needed.
+  assert sum(counts.values()) == 2
+  cond = lambda x: jax.lax.cond(x.sum() > 0, lambda a: a @ a, lambda a: a, x)
+  assert benchmark.live_convs_and_dots(jax.make_jaxpr(cond)(jnp.ones((3, 3))))[2] == {"cond"}
 
 
 @pytest.mark.slow
@@ -166,7 +202,7 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   monkeypatch.setattr(benchmark, "TCMALLOC_PATH", str(fake_tcmalloc))
   opts = benchmark.Options(
       config="smoke", batches=(2,), sections=("limits", "kernels", "stages", "inference", "train",
-                                              "memory", "allocators"),
+                                              "convs", "memory", "allocators"),
       budget_s=0.02, kernel_config="smoke", kernel_images=2, gemm_sizes=(64,),
       bandwidth_bytes=2**20, memory_config="smoke", memory_batch=2, inference_batches=(1,))
   runner_calls = []
@@ -222,6 +258,12 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   assert train["finite"] and train["batch"] == 2 and train["pairs_per_s"] > 0
   assert train["flops"] > results["stages"][0]["flops"]  # fwd + bwd of 2 pairs > 1 fwd stage
   assert results["memory"]["peak_bytes"] > results["memory"]["state_bytes"] > 0
+  # The step's convolutions and matmuls (fast branch of the splat: no control flow left): most
+  # of its FLOPs, each timed.
+  convs = results["train_convs"]
+  assert convs["count"] >= convs["distinct"] > 5 and convs["seconds"] > 0
+  assert 0.5 * train["flops"] < convs["flops"] <= 1.01 * train["flops"]
+  assert all(r["median_s"] > 0 and r["count"] >= 1 for r in convs["largest"])
   # Alternating default, glibc-tuned, tcmalloc: the environments the child processes get.
   envs = [c[2] for c in runner_calls]
   assert [e.get("LD_PRELOAD") for e in envs] == [None, None, benchmark.TCMALLOC_PATH] * 2
@@ -248,6 +290,7 @@ def test_harness_runs_smoke(fast_compiles, monkeypatch, tmp_path):
   section = benchmark.markdown_section(results)
   assert "Limits: fp32 GEMM" in section and "allocator" in section and "| target (" in section
   assert "Allocators (train section" in section and "glibc-tuned 0.44" in section
+  assert "Convolutions and matmuls of the train step (B = 2)" in section
 
 
 def test_stages_time_the_refinement(fast_compiles):

@@ -22,6 +22,7 @@ the model's variables, and their composition is checked against the full model
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -682,15 +683,20 @@ def train_batch(cfg: config_lib.Config, global_batch: int, mesh, *, seed: int = 
   return sharding_lib.host_to_global(host, mesh, global_batch)
 
 
-def _prepare_train_step(cfg: config_lib.Config, mesh, global_batch: int, *,
-                        form: str | None = None, taken_branch: bool = False):
-  """(call, row): `call()` runs one optimiser update (state donated and fed back) and returns
-  (state, metrics); `row` has everything but the timing."""
+def _train_step_args(cfg: config_lib.Config, mesh, global_batch: int):
+  """(state, batch, rng) of the train step: the preset's initial state, a synthetic batch."""
   sharding_lib.check_global_batch(global_batch, mesh)
   init_rng, dropout_rng = train_lib.init_rngs(cfg.train.seed)
   state = train_lib.create_train_state(cfg, mesh, init_rng)
   batch = train_batch(cfg, global_batch, mesh)
-  rng = jax.device_put(dropout_rng, sharding_lib.replicated(mesh))
+  return state, batch, jax.device_put(dropout_rng, sharding_lib.replicated(mesh))
+
+
+def _prepare_train_step(cfg: config_lib.Config, mesh, global_batch: int, *,
+                        form: str | None = None, taken_branch: bool = False):
+  """(call, row): `call()` runs one optimiser update (state donated and fed back) and returns
+  (state, metrics); `row` has everything but the timing."""
+  state, batch, rng = _train_step_args(cfg, mesh, global_batch)
   step = train_lib.make_train_step(cfg, mesh, form)
   compiled = compile_aot(step, state, batch, rng, jitted=True, taken_branch=taken_branch)
   holder = {"state": state}
@@ -767,6 +773,78 @@ def train_step_memory(cfg: config_lib.Config, global_batch: int) -> dict:
   return {"config": cfg.name, "batch": global_batch, "lower_s": compiled.lower_s,
           "compile_s": compiled.compile_s, "flops": compiled.flops,
           "state_bytes": nbytes(state), "backend": jax.default_backend(), **compiled.memory}
+
+
+_CONV_PRIMITIVES = ("conv_general_dilated", "dot_general")
+_CONTROL_FLOW = ("cond", "while", "scan")
+
+
+def live_convs_and_dots(closed_jaxpr) -> tuple[dict, dict, set[str]]:
+  """The convolutions and matmuls a program runs: ({key: count}, {key: one eqn}, control flow).
+
+  Dead equations are dropped first (`dce_jaxpr`: e.g. the primal conv that `jax.vjp` traces
+  inside a custom backward, which XLA removes too); nested jaxprs (pjit, custom_vjp calls) are
+  walked with their multiplicity. A key is (primitive, operand shapes and dtypes, params).
+  The third item names the control-flow primitives met (a cond would count both branches).
+  """
+  from jax._src.interpreters import partial_eval as pe  # noqa: PLC0415  (no public DCE)
+  from jax.extend import core as jex_core  # noqa: PLC0415
+  counts: dict = {}
+  eqns: dict = {}
+  control: set[str] = set()
+
+  def walk(jp):
+    jp, _ = pe.dce_jaxpr(jp, [True] * len(jp.outvars))
+    for e in jp.eqns:
+      if e.primitive.name in _CONV_PRIMITIVES:
+        key = (e.primitive.name, tuple((tuple(v.aval.shape), str(v.aval.dtype)) for v in e.invars),
+               str(sorted((k, str(v)) for k, v in e.params.items())))
+        counts[key] = counts.get(key, 0) + 1
+        eqns.setdefault(key, e)
+      if e.primitive.name in _CONTROL_FLOW:
+        control.add(e.primitive.name)
+      for value in e.params.values():
+        for sub in (value if isinstance(value, (list, tuple)) else [value]):
+          if isinstance(sub, jex_core.ClosedJaxpr):
+            walk(sub.jaxpr)
+          elif isinstance(sub, jex_core.Jaxpr):
+            walk(sub)
+
+  walk(closed_jaxpr.jaxpr)
+  return counts, eqns, control
+
+
+def train_step_convs(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float = 0.05,
+                     taken_branch: bool = False) -> dict:
+  """Every convolution and matmul of the train step, each compiled and timed alone at its shape
+  (random operands; median of `time_calls`), summed with its multiplicity: the time the step
+  would take if nothing but XLA's own conv and GEMM kernels cost anything.
+
+  `taken_branch`: trace the "columns" splat as its fast branch alone (`compile_aot`). With any
+  other control flow around them the sum is no floor: {"skipped": why}.
+  """
+  state, batch, rng = _train_step_args(cfg, mesh, global_batch)
+  with lss.columns_fast_branch_only() if taken_branch else contextlib.nullcontext():
+    closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
+  counts, eqns, control = live_convs_and_dots(closed)
+  if control:
+    return {"skipped": f"the step has control flow ({', '.join(sorted(control))}): a sum over "
+                       "its convolutions would count branches that do not run"}
+  rows, key_rng = [], np.random.default_rng(0)
+  for key, count in counts.items():
+    e = eqns[key]
+    args = [jnp.asarray(key_rng.standard_normal(v.aval.shape).astype(v.aval.dtype))
+            for v in e.invars]
+    compiled = compile_aot(functools.partial(e.primitive.bind, **e.params), *args)
+    timing = time_calls(lambda c=compiled, a=args: c(*a), budget_s=budget_s, min_iters=5)
+    rows.append({"primitive": e.primitive.name, "shapes": [list(s) for s, _ in key[1]],
+                 "count": count, "median_s": timing["median_s"], "flops": compiled.flops or 0.0})
+  rows.sort(key=lambda r: -r["count"] * r["median_s"])
+  seconds = sum(r["count"] * r["median_s"] for r in rows)
+  flops = sum(r["count"] * r["flops"] for r in rows)
+  return {"config": cfg.name, "batch": global_batch, "distinct": len(rows),
+          "count": sum(r["count"] for r in rows), "seconds": seconds, "flops": flops,
+          "flop_per_s": flops / seconds if seconds else None, "largest": rows[:8]}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -846,8 +924,8 @@ def markdown_table(header: Sequence[str], lines: Sequence[Sequence[Any]]) -> str
 # ---------------------------------------------------------------------------------------------
 # The whole run.
 
-SECTIONS = ("limits", "kernels", "stages", "inference", "predict", "train", "scaling", "memory",
-            "allocators")
+SECTIONS = ("limits", "kernels", "stages", "inference", "predict", "train", "scaling", "convs",
+            "memory", "allocators")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1150,6 +1228,22 @@ def _train(run: _Run) -> None:
   log(format_table(train_rows + run.results.get("device_scaling", [])[1:]))
 
 
+def _convs(run: _Run) -> None:
+  """The preset's train step at the largest batch as its convolutions and matmuls alone, each
+  timed in isolation (`train_step_convs`)."""
+  batch = max(run.batches)
+  run.log(f"convolutions and matmuls of the train step ({run.opts.config}, B = {batch}), each "
+          "timed alone ...")
+  one_device = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
+  convs = train_step_convs(run.cfg, one_device, batch, taken_branch=run.fast)
+  run.results["train_convs"] = convs
+  if "seconds" in convs:
+    run.log(f"  {convs['count']} in all ({convs['distinct']} shapes): {_fmt_s(convs['seconds'])}"
+            f", {convs['flops'] / 1e9:.1f} GFLOP")
+  else:
+    run.log(f"  skipped: {convs['skipped']}")
+
+
 def _memory(run: _Run) -> None:
   """Shape-only compile of the `memory_config` train step at `memory_batch`: its peak memory."""
   opts = run.opts
@@ -1242,6 +1336,7 @@ _STEPS: tuple[tuple[Callable[[_Run], None], tuple[str, ...] | None], ...] = (
     (_inference, ("inference",)),
     (_predict, ("predict",)),
     (_train, ("train", "scaling")),
+    (_convs, ("convs",)),
     (_memory, ("memory",)),
     (_allocators, ("allocators",)),
 )
@@ -1344,6 +1439,7 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                   "value": stage["fraction_of_gemm"], "goal": ">= 0.7 (CPU)",
                   "met": stage["fraction_of_gemm"] >= 0.7 if cpu else None})
   train_rows = results.get("train", [])
+  convs = results.get("train_convs", {})
   own = [r for r in train_rows if not r.get("baseline") and not r.get("option")]
   for row in sorted(own, key=lambda r: r["batch"])[-1:]:  # the preset's step at its batch
     if row.get("fraction_of_gemm") is not None:
@@ -1359,6 +1455,10 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
       out.append({"name": f"train step ({results['config']}, B = {row['batch']}) median / "
                           "(XLA's bytes accessed / bandwidth)",
                   "value": row["median_s"] / roof_s, "goal": "report", "met": None})
+    if convs.get("seconds") and convs["batch"] == row["batch"] and row.get("median_s"):
+      out.append({"name": f"train step's convolutions + matmuls alone ({convs['count']}, each "
+                          f"timed in isolation, summed) / the step's median (B = {row['batch']})",
+                  "value": convs["seconds"] / row["median_s"], "goal": "report", "met": None})
   for base in [r for r in train_rows if r.get("baseline")][:1]:
     # The preset's own step at the baseline's batch, timed in alternation with it (the last
     # such row before it).
@@ -1395,6 +1495,13 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
       out.append({"name": f"train step FLOP/s / GEMM FLOP/s that 3 x {base} would take "
                           f"(B = {tuned['batch']})", "value": need, "goal": "report",
                   "met": None})
+    # Above 1, the bar's step time is spent before anything but the convolutions and matmuls
+    # runs: it needs faster conv kernels than XLA's own, or fewer conv FLOPs per pair.
+    if convs.get("seconds") and convs["batch"] == tuned["batch"]:
+      out.append({"name": f"train step's convolutions + matmuls alone / the step time that 3 x "
+                          f"{base} would take (B = {tuned['batch']})",
+                  "value": convs["seconds"] / (default["baseline_median_s"] / 3.0),
+                  "goal": "report", "met": None})
   memory = results.get("memory")
   if memory and memory.get("peak_bytes"):
     out.append({"name": f"{memory['config']} train step B = {memory['batch']} peak memory (GB, "
@@ -1459,6 +1566,13 @@ def markdown_section(results: dict[str, Any]) -> str:
                  + ", ".join(f"{k} {v['pairs_per_s']:.2f}" + (
                      f" (baseline step {v['baseline_pairs_per_s']:.2f})"
                      if "baseline_pairs_per_s" in v else "") for k, v in timed.items()) + ".")
+  convs = results.get("train_convs", {})
+  if convs.get("seconds"):
+    lines.append("")
+    lines.append(f"Convolutions and matmuls of the train step (B = {convs['batch']}), each timed "
+                 f"alone at its shape: {convs['count']} ({convs['distinct']} shapes), "
+                 f"{_fmt_s(convs['seconds'])} summed, {convs['flops'] / 1e9:.1f} GFLOP "
+                 f"({convs['flop_per_s'] / 1e9:.0f} GFLOP/s).")
   if results.get("targets"):
     lines.append("")
     lines.append(markdown_table(

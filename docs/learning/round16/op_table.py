@@ -14,7 +14,6 @@ bevodom_jax is imported before jax, so the program is the one the commands run (
 """
 
 import argparse
-import collections
 import time
 
 from bevodom_jax import config as config_lib  # isort: skip
@@ -22,8 +21,6 @@ from bevodom_jax.bench import benchmark as bench  # isort: skip
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax._src.interpreters import partial_eval as pe  # dce_jaxpr: no public equivalent
-from jax.extend import core as jcore
 
 from bevodom_jax import lss
 from bevodom_jax.train import sharding as sharding_lib
@@ -31,24 +28,6 @@ from bevodom_jax.train import step as train_lib
 from experiments.configs import kitti as presets
 
 MIN_FLOPS = 2e7
-PRIMITIVES = ("conv_general_dilated", "dot_general")
-
-
-def _ops(jaxpr, found):
-  """Every conv / dot eqn of `jaxpr` and the jaxprs nested in it (DCE'd first)."""
-  jaxpr, _ = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
-  for eqn in jaxpr.eqns:
-    if eqn.primitive.name in PRIMITIVES:
-      found.append(eqn)
-    for value in eqn.params.values():
-      for sub in value if isinstance(value, (list, tuple)) else [value]:
-        if isinstance(sub, jcore.ClosedJaxpr):
-          _ops(sub.jaxpr, found)
-        elif isinstance(sub, jcore.Jaxpr):
-          _ops(sub, found)
-  return found
-
-
 def _flops(eqn) -> float:
   out = eqn.outvars[0].aval.shape
   if eqn.primitive.name == "dot_general":
@@ -86,22 +65,18 @@ def main() -> None:
   batch = bench.train_batch(cfg, cfg.train.batch_size, mesh)
   with lss.columns_fast_branch_only():
     closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, dropout_rng)
-  groups = collections.OrderedDict()
-  for eqn in _ops(closed.jaxpr, []):
-    key = (eqn.primitive.name, tuple(v.aval.shape for v in eqn.invars),
-           tuple(sorted((k, str(v)) for k, v in eqn.params.items())))
-    groups.setdefault(key, []).append(eqn)
+  counts, eqns, _ = bench.live_convs_and_dots(closed)  # dead code removed, as XLA does
   rng = np.random.default_rng(0)
   ops = []
-  for eqns in groups.values():
-    eqn = eqns[0]
+  for key, count in counts.items():
+    eqn = eqns[key]
     if _flops(eqn) < MIN_FLOPS:
       continue
     operands = [jnp.asarray(rng.standard_normal(v.aval.shape).astype(v.aval.dtype))
                 for v in eqn.invars]
     fn = jax.jit(lambda *a, eqn=eqn: eqn.primitive.bind(*a, **eqn.params))
     jax.block_until_ready(fn(*operands))
-    ops.append({"eqn": eqn, "count": len(eqns), "fn": fn, "args": operands, "times": []})
+    ops.append({"eqn": eqn, "count": count, "fn": fn, "args": operands, "times": []})
   call, _ = bench._prepare_train_step(cfg, mesh, cfg.train.batch_size, taken_branch=True)
   for _ in range(3):
     jax.block_until_ready(call())
