@@ -12,6 +12,8 @@ from bevodom_jax.eval import trajectory_io
 from bevodom_jax.reference import metrics as ref
 from data_prep import fake_kitti
 
+import _train_testlib as lib
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -132,7 +134,8 @@ def test_test_sequence_without_poses(tmp_path):
 
 
 def _run_learning(args, cwd, timeout=900):
-  env = dict(os.environ, PYTHONPATH=REPO)
+  # The tool's plumbing, not a user's first run: XLA's cheap compiles (~40 of ~110 s saved).
+  env = dict(os.environ, PYTHONPATH=REPO, **lib.FAST_COMPILE_ENV)
   env.pop("XLA_FLAGS", None)
   return subprocess.run([sys.executable, "-m", "experiments.learning", *args], cwd=cwd, env=env,
                         capture_output=True, text=True, timeout=timeout)

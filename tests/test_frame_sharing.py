@@ -17,6 +17,11 @@ from bevodom_jax.train import sharding as sharding_lib
 from bevodom_jax.train import step as train_lib
 from experiments.configs import kitti as presets
 
+import _train_testlib as lib
+
+# Equalities of two programs of the same function, not speed: XLA's cheap compiles.
+fast_compiles = pytest.fixture(scope="module", autouse=True)(lib.fast_compiles_fixture)
+
 
 def _chained_batch(cfg, chains: int, length: int, seed: int = 0) -> dict:
   """Random pairs laid out as chains: pair k's frame t+1 is pair k+1's frame t (same camera
