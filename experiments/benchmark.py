@@ -28,7 +28,7 @@ on a 2-core CPU.
 
 GPU (paper numbers, frames/s beside the paper's > 60 fps on an RTX 4090):
     python -m experiments.benchmark --config paper --batch 16 --only limits kernels stages \
-        inference train memory --json runs/benchmark-gpu.json
+        inference train convs memory --json runs/benchmark-gpu.json
 """
 
 from __future__ import annotations
