@@ -179,20 +179,19 @@ def test_live_convs_and_dots_counts_what_runs():
     m = x.reshape(-1, 3)[:3]
     return jnp.sum(conv(x, w)) + jnp.sum(inner(m)) + jnp.sum(inner(m + 1.0))
 
-  counts, eqns, control = benchmark.live_convs_and_dots(jax.make_jaxpr(f)(x, w))
+  ops, control = benchmark.live_convs_and_dots(jax.make_jaxpr(f)(x, w))
   by_primitive = {}
-  for (name, _, _), n in counts.items():
-    by_primitive[name] = by_primitive.get(name, 0) + n
+  for eqn, n in ops:
+    by_primitive[eqn.primitive.name] = by_primitive.get(eqn.primitive.name, 0) + n
   assert by_primitive == {"conv_general_dilated": 1, "dot_general": 2} and not control
-  assert all(eqns[k].primitive.name == k[0] for k in counts)
   # The custom backward of the replicate-padded conv traces its primal VALID conv: dropped.
   grad = jax.grad(lambda x, w: jnp.sum(lowering.conv_replicate_padded(
       x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))), (0, 1))
-  counts, _, _ = benchmark.live_convs_and_dots(jax.make_jaxpr(grad)(x, w))
+  ops, _ = benchmark.live_convs_and_dots(jax.make_jaxpr(grad)(x, w))
   # The backward: one input-gradient and one kernel-gradient conv; the forward is not needed.
-  assert sum(counts.values()) == 2
+  assert sum(n for _, n in ops) == 2
   cond = lambda x: jax.lax.cond(x.sum() > 0, lambda a: a @ a, lambda a: a, x)
-  assert benchmark.live_convs_and_dots(jax.make_jaxpr(cond)(jnp.ones((3, 3))))[2] == {"cond"}
+  assert benchmark.live_convs_and_dots(jax.make_jaxpr(cond)(jnp.ones((3, 3))))[1] == {"cond"}
 
 
 @pytest.mark.slow

@@ -779,18 +779,17 @@ _CONV_PRIMITIVES = ("conv_general_dilated", "dot_general")
 _CONTROL_FLOW = ("cond", "while", "scan")
 
 
-def live_convs_and_dots(closed_jaxpr) -> tuple[dict, dict, set[str]]:
-  """The convolutions and matmuls a program runs: ({key: count}, {key: one eqn}, control flow).
+def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
+  """The convolutions and matmuls a program runs: ([(eqn, count)], control flow).
 
   Dead equations are dropped first (`dce_jaxpr`: e.g. the primal conv that `jax.vjp` traces
   inside a custom backward, which XLA removes too); nested jaxprs (pjit, custom_vjp calls) are
-  walked with their multiplicity. A key is (primitive, operand shapes and dtypes, params).
-  The third item names the control-flow primitives met (a cond would count both branches).
+  walked with their multiplicity. Equations of the same primitive, operand shapes and dtypes
+  and params are one entry with their count. The second item names the control-flow primitives met (a cond would count both branches).
   """
   from jax._src.interpreters import partial_eval as pe  # noqa: PLC0415  (no public DCE)
   from jax.extend import core as jex_core  # noqa: PLC0415
-  counts: dict = {}
-  eqns: dict = {}
+  found: dict = {}  # key -> [eqn, count]
   control: set[str] = set()
 
   def walk(jp):
@@ -799,8 +798,7 @@ def live_convs_and_dots(closed_jaxpr) -> tuple[dict, dict, set[str]]:
       if e.primitive.name in _CONV_PRIMITIVES:
         key = (e.primitive.name, tuple((tuple(v.aval.shape), str(v.aval.dtype)) for v in e.invars),
                str(sorted((k, str(v)) for k, v in e.params.items())))
-        counts[key] = counts.get(key, 0) + 1
-        eqns.setdefault(key, e)
+        found.setdefault(key, [e, 0])[1] += 1
       if e.primitive.name in _CONTROL_FLOW:
         control.add(e.primitive.name)
       for value in e.params.values():
@@ -811,7 +809,7 @@ def live_convs_and_dots(closed_jaxpr) -> tuple[dict, dict, set[str]]:
             walk(sub)
 
   walk(closed_jaxpr.jaxpr)
-  return counts, eqns, control
+  return [(e, count) for e, count in found.values()], control
 
 
 def train_step_convs(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float = 0.05,
@@ -826,18 +824,17 @@ def train_step_convs(cfg: config_lib.Config, mesh, global_batch: int, *, budget_
   state, batch, rng = _train_step_args(cfg, mesh, global_batch)
   with lss.columns_fast_branch_only() if taken_branch else contextlib.nullcontext():
     closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
-  counts, eqns, control = live_convs_and_dots(closed)
+  ops, control = live_convs_and_dots(closed)
   if control:
     return {"skipped": f"the step has control flow ({', '.join(sorted(control))}): a sum over "
                        "its convolutions would count branches that do not run"}
   rows, key_rng = [], np.random.default_rng(0)
-  for key, count in counts.items():
-    e = eqns[key]
+  for e, count in ops:
     args = [jnp.asarray(key_rng.standard_normal(v.aval.shape).astype(v.aval.dtype))
             for v in e.invars]
     compiled = compile_aot(functools.partial(e.primitive.bind, **e.params), *args)
     timing = time_calls(lambda c=compiled, a=args: c(*a), budget_s=budget_s, min_iters=5)
-    rows.append({"primitive": e.primitive.name, "shapes": [list(s) for s, _ in key[1]],
+    rows.append({"primitive": e.primitive.name, "shapes": [list(v.aval.shape) for v in e.invars],
                  "count": count, "median_s": timing["median_s"], "flops": compiled.flops or 0.0})
   rows.sort(key=lambda r: -r["count"] * r["median_s"])
   seconds = sum(r["count"] * r["median_s"] for r in rows)

@@ -65,11 +65,10 @@ def main() -> None:
   batch = bench.train_batch(cfg, cfg.train.batch_size, mesh)
   with lss.columns_fast_branch_only():
     closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, dropout_rng)
-  counts, eqns, _ = bench.live_convs_and_dots(closed)  # dead code removed, as XLA does
+  live, _ = bench.live_convs_and_dots(closed)  # dead code removed, as XLA does
   rng = np.random.default_rng(0)
   ops = []
-  for key, count in counts.items():
-    eqn = eqns[key]
+  for eqn, count in live:
     if _flops(eqn) < MIN_FLOPS:
       continue
     operands = [jnp.asarray(rng.standard_normal(v.aval.shape).astype(v.aval.dtype))
