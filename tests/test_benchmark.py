@@ -149,7 +149,7 @@ def test_roofline_targets():
                                             "runs": runs},
                             "default": {"baseline_median_s": 0.9, "baseline_min_s": 0.8,
                                         "runs": runs}},
-             "train_convs": {"batch": 8, "count": 40, "seconds": 0.2}}
+             "train_convs": {"batch": 8, "count": 40, "seconds": 0.2, "flops": 5e9}}
   by_name = {t["name"]: t for t in benchmark.targets(results)}
   memory = by_name["train step (cpu, B = 8) median / (XLA's bytes accessed / bandwidth)"]
   assert memory["value"] == pytest.approx(0.25 / 0.2) and memory["met"] is None
@@ -164,6 +164,10 @@ def test_roofline_targets():
   floor = by_name["train step's convolutions + matmuls alone / the step time that 3 x [xla, "
                   "glibc default, no YNNPACK] would take (B = 8)"]
   assert floor["value"] == pytest.approx(0.2 / (0.9 / 3)) and floor["met"] is None
+  # The fresh-process step 0.3 s, 0.2 s of it convs alone: 0.1 s rest + 5 GFLOP at 100 GFLOP/s.
+  ceiling = by_name["train step pairs/s with its convolutions + matmuls at the GEMM rate (the "
+                    "rest as measured) / [xla, glibc default, no YNNPACK] (B = 8)"]
+  assert ceiling["value"] == pytest.approx(0.9 / (0.1 + 0.05)) and ceiling["met"] is None
 
 
 def test_live_convs_and_dots_counts_what_runs():

@@ -812,6 +812,15 @@ def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
   return [(e, count) for e, count in found.values()], control
 
 
+def train_step_convs_and_dots(cfg: config_lib.Config, mesh, global_batch: int, *,
+                              taken_branch: bool = False):
+  """`live_convs_and_dots` of the preset's train step at `global_batch` (traced, not run)."""
+  state, batch, rng = _train_step_args(cfg, mesh, global_batch)
+  with lss.columns_fast_branch_only() if taken_branch else contextlib.nullcontext():
+    closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
+  return live_convs_and_dots(closed)
+
+
 def train_step_convs(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float = 0.05,
                      taken_branch: bool = False) -> dict:
   """Every convolution and matmul of the train step, each compiled and timed alone at its shape
@@ -821,10 +830,7 @@ def train_step_convs(cfg: config_lib.Config, mesh, global_batch: int, *, budget_
   `taken_branch`: trace the "columns" splat as its fast branch alone (`compile_aot`). With any
   other control flow around them the sum is no floor: {"skipped": why}.
   """
-  state, batch, rng = _train_step_args(cfg, mesh, global_batch)
-  with lss.columns_fast_branch_only() if taken_branch else contextlib.nullcontext():
-    closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
-  ops, control = live_convs_and_dots(closed)
+  ops, control = train_step_convs_and_dots(cfg, mesh, global_batch, taken_branch=taken_branch)
   if control:
     return {"skipped": f"the step has control flow ({', '.join(sorted(control))}): a sum over "
                        "its convolutions would count branches that do not run"}
@@ -1499,6 +1505,16 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                           f"{base} would take (B = {tuned['batch']})",
                   "value": convs["seconds"] / (default["baseline_median_s"] / 3.0),
                   "goal": "report", "met": None})
+      # What faster conv kernels alone could give: the step with its convolutions and matmuls
+      # at the GEMM rate and everything else as it takes now (the step's median less their
+      # time alone). Below 3, the bar also needs the rest of the step to shrink.
+      if convs.get("flops") and peak:
+        rest_s = max(tuned["median_s"] - convs["seconds"], 0.0)
+        ceiling_s = rest_s + convs["flops"] / peak
+        out.append({"name": f"train step pairs/s with its convolutions + matmuls at the GEMM "
+                            f"rate (the rest as measured) / {base} (B = {tuned['batch']})",
+                    "value": default["baseline_median_s"] / ceiling_s, "goal": "report",
+                    "met": None})
   memory = results.get("memory")
   if memory and memory.get("peak_bytes"):
     out.append({"name": f"{memory['config']} train step B = {memory['batch']} peak memory (GB, "

@@ -22,9 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bevodom_jax import lss
 from bevodom_jax.train import sharding as sharding_lib
-from bevodom_jax.train import step as train_lib
 from experiments.configs import kitti as presets
 
 MIN_FLOPS = 2e7
@@ -60,12 +58,8 @@ def main() -> None:
   args = parser.parse_args()
   cfg = config_lib.apply_overrides(presets.get_config("cpu"), args.overrides)
   mesh = sharding_lib.make_mesh(config_lib.MeshConfig(num_devices=1))
-  init_rng, dropout_rng = train_lib.init_rngs(cfg.train.seed)
-  state = train_lib.create_train_state(cfg, mesh, init_rng)
-  batch = bench.train_batch(cfg, cfg.train.batch_size, mesh)
-  with lss.columns_fast_branch_only():
-    closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, dropout_rng)
-  live, _ = bench.live_convs_and_dots(closed)  # dead code removed, as XLA does
+  # Dead code removed, as XLA does.
+  live, _ = bench.train_step_convs_and_dots(cfg, mesh, cfg.train.batch_size, taken_branch=True)
   rng = np.random.default_rng(0)
   ops = []
   for eqn, count in live:
