@@ -785,7 +785,8 @@ def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
   Dead equations are dropped first (`dce_jaxpr`: e.g. the primal conv that `jax.vjp` traces
   inside a custom backward, which XLA removes too); nested jaxprs (pjit, custom_vjp calls) are
   walked with their multiplicity. Equations of the same primitive, operand shapes and dtypes
-  and params are one entry with their count. The second item names the control-flow primitives met (a cond would count both branches).
+  and params are one entry with their count. The second item names the control-flow
+  primitives met (a cond would count both branches).
   """
   from jax._src.interpreters import partial_eval as pe  # noqa: PLC0415  (no public DCE)
   from jax.extend import core as jex_core  # noqa: PLC0415

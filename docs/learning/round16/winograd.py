@@ -90,23 +90,21 @@ def _kernel_transform(w, m):
   return jnp.einsum("ai,bj,ijco->abco", g, g, w).reshape(-1, *w.shape[2:])
 
 
-def _tile_counts(xp, m):
+def _tiling(xp, m):
+  """(ho, wo, ty, tx, pad) of a VALID 3x3 conv over `xp`: its output size, the tiles of m x m
+  outputs that cover it, and the zero padding (bottom / right) of `xp` or of a cotangent of the
+  output to whole tiles."""
   ho, wo = xp.shape[1] - 2, xp.shape[2] - 2
-  return ho, wo, -(-ho // m), -(-wo // m)
-
-
-def _pad_to_tiles(x, m, h, w):
-  """`x` padded with zeros at the bottom / right to whole tiles of m outputs."""
-  ty, tx = -(-h // m), -(-w // m)
-  return jnp.pad(x, ((0, 0), (0, m * ty - h), (0, m * tx - w), (0, 0)))
+  ty, tx = -(-ho // m), -(-wo // m)
+  return ho, wo, ty, tx, ((0, 0), (0, m * ty - ho), (0, m * tx - wo), (0, 0))
 
 
 def winograd_same(m: int):
   """A 'SAME' stride-1 3x3 convolution (NHWC, HWIO) in the Winograd form F(m x m, 3 x 3)."""
 
   def valid(xp, w):
-    ho, wo, ty, tx = _tile_counts(xp, m)
-    v = _input_transform(_pad_to_tiles(xp, m, ho, wo), m, ty, tx)
+    ho, wo, ty, tx, pad = _tiling(xp, m)
+    v = _input_transform(jnp.pad(xp, pad), m, ty, tx)
     prod = lax.dot_general(v, _kernel_transform(w, m), (((2,), (1,)), ((0,), (0,))))
     return _output_transform(prod, m, xp.shape[0], ty, tx)[:, :ho, :wo]
 
@@ -117,11 +115,12 @@ def winograd_same(m: int):
 
   def bwd(res, g):
     xp, w = res
-    ho, wo, ty, tx = _tile_counts(xp, m)
+    _, _, ty, tx, pad = _tiling(xp, m)
     dxp = conv(jnp.pad(g, ((0, 0), (2, 2), (2, 2), (0, 0))),
                jnp.transpose(w[::-1, ::-1], (0, 1, 3, 2)))
-    v = _input_transform(_pad_to_tiles(xp, m, ho, wo), m, ty, tx)
-    dm = _output_transform_t(_pad_to_tiles(g, m, ho, wo), m, ty, tx)
+    # The transformed input is recomputed, not saved: it is 2.25-4 x the input's size.
+    v = _input_transform(jnp.pad(xp, pad), m, ty, tx)
+    dm = _output_transform_t(jnp.pad(g, pad), m, ty, tx)
     du = lax.dot_general(v, dm, (((1,), (1,)), ((0,), (0,))))
     gm = np.array(TRANSFORMS[m]["G"], np.float32)
     dw = jnp.einsum("ai,bj,abco->ijco", gm, gm, du.reshape(m + 2, m + 2, *w.shape[2:]))
