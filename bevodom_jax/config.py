@@ -76,6 +76,11 @@ class DataConfig:
   shuffle_buffer: int = 2048
   prefetch: int = 2
   num_parallel_calls: int = 2
+  # The training stream keeps this host's training frames decoded (at `image_hw`, uint8) in
+  # memory after their first pass when they fit in this many MiB, so later epochs decode no PNG:
+  # the same batches, the decode's CPU time left to the train step (DESIGN.md, "Frame cache").
+  # 0: decode every epoch (what a larger set does anyway).
+  frame_cache_mb: int = 2048
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,7 +1,9 @@
 """tf.data pipeline over the TFRecord dataset (bevodom_jax.data.input_pipeline)."""
 
 import dataclasses
+import gc
 import os
+import shutil
 
 import cv2
 import numpy as np
@@ -324,6 +326,35 @@ def test_deterministic_and_exactly_resumable(dataset):
       np.testing.assert_array_equal(x[key], y[key])
   other = _batches(ip.train_dataset(out, data, global_batch=4, seed=4), 3)
   assert not all(np.array_equal(x["frame_ids"], y["frame_ids"]) for x, y in zip(a, other))
+
+
+def test_frame_cache_gives_the_decoded_stream_and_reads_no_file_again(dataset, tmp_path):
+  _, out, _ = dataset
+  copy = str(tmp_path / "tfrecords")
+  shutil.copytree(out, copy)
+  streams = {}
+  for cache_mb in (0, 64):
+    data = dataclasses.replace(DATA, frame_cache_mb=cache_mb)
+    streams[cache_mb] = ip.train_dataset(copy, data, global_batch=4, seed=3, start_step=2)
+  gc.collect()  # the stream holds every Python object its tf.data functions call
+  assert not streams[0].frame_cache and streams[64].frame_cache
+  assert streams[64].frame_cache_mb == round((60 + 36) * 52 * 150 * 3 / 2**20, 1)  # 00 + 01
+  epoch = streams[0].examples_per_epoch // 4
+  first = {k: _batches(it, 2 * epoch) for k, it in streams.items()}  # every shard read once
+  for x, y in zip(first[0], first[64]):
+    for key in x:
+      np.testing.assert_array_equal(x[key], y[key], err_msg=key)
+  os.rename(copy, copy + "-gone")  # the cached stream reads no file from here on
+  later = _batches(streams[64], 2 * epoch)
+  again = _batches(ip.train_dataset(out, DATA, global_batch=4, seed=3, start_step=2 + 2 * epoch),
+                   2 * epoch)
+  for x, y in zip(later, again):
+    for key in x:
+      np.testing.assert_array_equal(x[key], y[key], err_msg=key)
+  with pytest.raises(ip.import_tf().errors.NotFoundError):
+    _batches(streams[0], 2 * epoch)  # the decoding stream opens the shards again
+  with pytest.raises(ValueError, match="data.frame_cache_mb"):
+    ip.train_dataset(out, dataclasses.replace(DATA, frame_cache_mb=-1), global_batch=4, seed=3)
 
 
 def test_per_host_sharding_is_disjoint(dataset):

@@ -22,7 +22,9 @@ cheap to resume):
 - Epoch e: the shards in a seeded order, cut into groups of `G = max(1, shuffle_buffer //
   max shard frames)` shards. A group's frames are decoded and resized once (parallel,
   deterministic order) into one uint8 tensor; its pairs are emitted in a seeded random order
-  (a full shuffle of the group, i.e. the shuffle buffer is `shuffle_buffer` frames). Epochs follow
+  (a full shuffle of the group, i.e. the shuffle buffer is `shuffle_buffer` frames). When the
+  host's frames fit in `data.frame_cache_mb`, each shard's decoded frames stay in memory after
+  its first pass (`cache()`), so later epochs decode nothing (the same batches). Epochs follow
   each other (shuffle before repeat); batches of B = global_batch // process_count pairs, with
   drop_remainder; normalisation to float32 after batching; prefetch.
 - `start_step` resumes exactly: the epoch length (pairs per epoch) is known from the plan, so the
@@ -254,6 +256,10 @@ class TrainPlan:
   @property
   def files(self) -> list[str]:
     return [s.file for s in self.shards]
+
+  @property
+  def shard_frames(self) -> dict[str, int]:
+    return {s.file: s.num_frames for s in self.shards}
 
   def epoch(self, epoch: int) -> list[_Group]:
     order = np.argsort(hash_uniform(self.seed, epoch, _PURPOSE_SHARD_ORDER,
@@ -509,6 +515,9 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
     raise ValueError(f"data.pair_chain_length {data_cfg.pair_chain_length} must divide the "
                      f"per-host batch {batch} (train.batch_size {global_batch} / "
                      f"{process_count} hosts)")
+  if data_cfg.frame_cache_mb < 0:
+    raise ValueError(f"data.frame_cache_mb: expected >= 0 (0: no cache), got "
+                     f"{data_cfg.frame_cache_mb}")
   info = spec.read_manifest(tfrecord_root)
   plan = TrainPlan(info, data_cfg, seed=seed, process_index=process_index,
                    process_count=process_count)
@@ -535,12 +544,38 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
   def decode_or_empty(serialized):
     return tf.cond(tf.strings.length(serialized) > 0, lambda: decode(serialized), lambda: empty)
 
-  frames = (tf.data.Dataset.from_generator(groups, output_signature=sig)
-            .flat_map(records)
-            .map(decode_or_empty, num_parallel_calls=data_cfg.num_parallel_calls,
-                 deterministic=True)
-            .batch(group_frames, drop_remainder=True)
-            .prefetch(1))
+  h, w = data_cfg.image_hw
+  cache_mb = sum(s.num_frames for s in plan.shards) * h * w * 3 / 2**20
+  frame_cache = cache_mb <= data_cfg.frame_cache_mb
+  if frame_cache:
+    # One decoded source per shard, cached in memory after its first pass and repeated; a group
+    # takes each of its shards' frames in order (one whole pass), then the empty frames, so the
+    # frames are those of the decoding path below and later epochs decode nothing.
+    source_of, shard_frames = {f: k for k, f in enumerate(plan.files)}, plan.shard_frames
+    sources = [tf.data.TFRecordDataset(f)
+               .map(decode, num_parallel_calls=data_cfg.num_parallel_calls, deterministic=True)
+               .cache().repeat() for f in plan.files]
+    sources.append(tf.data.Dataset.from_tensors(empty).repeat())
+
+    def choices():  # per group: the source of each of its `group_frames` frames
+      for g in groups():
+        ks = [np.full(shard_frames[f], source_of[f]) for f in g["files"]]
+        yield np.concatenate(ks + [np.full(g["pad"], len(plan.files))]).astype(np.int64)
+
+    choice = tf.data.Dataset.from_generator(
+        choices, output_signature=tf.TensorSpec([group_frames], tf.int64)).unbatch()
+    frames = tf.data.Dataset.choose_from_datasets(sources, choice)
+    # choose_from_datasets rewrites `choice` into a new graph that does not keep its Python
+    # generator alive: the iterator holds it, else a garbage collection ends the stream with
+    # "Could not find callback with key=pyfunc_N".
+    keep_alive = (choice,)
+  else:
+    keep_alive = ()
+    frames = (tf.data.Dataset.from_generator(groups, output_signature=sig)
+              .flat_map(records)
+              .map(decode_or_empty, num_parallel_calls=data_cfg.num_parallel_calls,
+                   deterministic=True))
+  frames = frames.batch(group_frames, drop_remainder=True).prefetch(1)
   pair_lists = tf.data.Dataset.from_generator(groups, output_signature=sig).map(
       lambda g: g["pairs"])
   make_pair = _pair_fn(tf)
@@ -557,7 +592,8 @@ def train_dataset(tfrecord_root: str, data_cfg: DataConfig, *, global_batch: int
         .prefetch(max(1, data_cfg.prefetch)))
   ds = ds.with_options(_options(tf, data_cfg))
   return _NumpyIterator(ds, examples_per_epoch=plan.examples_per_epoch, files=plan.files,
-                        batch_size=batch, plan=plan)
+                        batch_size=batch, plan=plan, frame_cache=frame_cache,
+                        frame_cache_mb=round(cache_mb, 1), _keep_alive=keep_alive)
 
 
 # ---------------------------------------------------------------------------------------------
