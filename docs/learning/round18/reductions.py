@@ -67,7 +67,8 @@ def main() -> None:
     closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
   counts = collections.Counter(_reductions(closed.jaxpr, []))
   total_reduce = total_best = 0.0
-  for (shape, axes, name), count in sorted(counts.items(), key=lambda kv: -np.prod(kv[0][0]) * kv[1]):
+  by_size = sorted(counts.items(), key=lambda kv: -np.prod(kv[0][0]) * kv[1])
+  for (shape, axes, name), count in by_size:
     x = jnp.asarray(np.random.default_rng(0).standard_normal(shape).astype(np.float32))
     t_reduce = _median_ms(lambda x, axes=axes: jnp.sum(x, axis=axes), x)
     t_gemv = None
