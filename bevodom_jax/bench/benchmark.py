@@ -779,8 +779,9 @@ _CONV_PRIMITIVES = ("conv_general_dilated", "dot_general")
 _CONTROL_FLOW = ("cond", "while", "scan")
 
 
-def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
-  """The convolutions and matmuls a program runs: ([(eqn, count)], control flow).
+def live_ops(closed_jaxpr, primitives: tuple[str, ...]
+             ) -> tuple[list[tuple[Any, int]], set[str]]:
+  """The equations of `primitives` a program runs: ([(eqn, count)], control flow).
 
   Dead equations are dropped first (`dce_jaxpr`: e.g. the primal conv that `jax.vjp` traces
   inside a custom backward, which XLA removes too); nested jaxprs (pjit, custom_vjp calls) are
@@ -796,7 +797,7 @@ def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
   def walk(jp):
     jp, _ = pe.dce_jaxpr(jp, [True] * len(jp.outvars))
     for e in jp.eqns:
-      if e.primitive.name in _CONV_PRIMITIVES:
+      if e.primitive.name in primitives:
         key = (e.primitive.name, tuple((tuple(v.aval.shape), str(v.aval.dtype)) for v in e.invars),
                str(sorted((k, str(v)) for k, v in e.params.items())))
         found.setdefault(key, [e, 0])[1] += 1
@@ -813,13 +814,24 @@ def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
   return [(e, count) for e, count in found.values()], control
 
 
+def live_convs_and_dots(closed_jaxpr) -> tuple[list[tuple[Any, int]], set[str]]:
+  """`live_ops` of the convolutions and matmuls."""
+  return live_ops(closed_jaxpr, _CONV_PRIMITIVES)
+
+
+def train_step_jaxpr(cfg: config_lib.Config, mesh, global_batch: int, *,
+                     taken_branch: bool = False):
+  """The preset's train step at `global_batch`, traced (not run); `taken_branch`: the
+  "columns" splat as its fast branch alone."""
+  state, batch, rng = _train_step_args(cfg, mesh, global_batch)
+  with lss.columns_fast_branch_only() if taken_branch else contextlib.nullcontext():
+    return jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
+
+
 def train_step_convs_and_dots(cfg: config_lib.Config, mesh, global_batch: int, *,
                               taken_branch: bool = False):
   """`live_convs_and_dots` of the preset's train step at `global_batch` (traced, not run)."""
-  state, batch, rng = _train_step_args(cfg, mesh, global_batch)
-  with lss.columns_fast_branch_only() if taken_branch else contextlib.nullcontext():
-    closed = jax.make_jaxpr(train_lib.make_train_step(cfg, mesh))(state, batch, rng)
-  return live_convs_and_dots(closed)
+  return live_convs_and_dots(train_step_jaxpr(cfg, mesh, global_batch, taken_branch=taken_branch))
 
 
 def train_step_convs(cfg: config_lib.Config, mesh, global_batch: int, *, budget_s: float = 0.05,
